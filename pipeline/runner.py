@@ -1,0 +1,445 @@
+"""Decide what is stale and run it.
+
+The unit of work is a stage for one video (per-video stages) or a stage for the whole project
+(global stages). A unit is *fresh* when its manifest exists and records the same schema
+version, parameter hash, code version and upstream/input hashes as now, and its outputs are
+unchanged on disk; otherwise it is *stale* (with the reasons) or *missing*.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import importlib.util
+import json
+import logging
+import os
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from pipeline import __version__
+from pipeline.config import Project, ProjectError, VideoSpec, config_dict, stage_config
+from pipeline.stage import Stage, StageContext
+from pipeline.store import (
+    MANIFEST_SCHEMA_VERSION,
+    HashCache,
+    atomic_write_json,
+    canonical_json,
+    current_hash,
+    hash_file,
+    hash_text,
+    output_record,
+    read_manifest,
+)
+
+log = logging.getLogger(__name__)
+
+
+class RunError(RuntimeError):
+    """A requested run cannot proceed (e.g. an upstream stage is missing or stale)."""
+
+
+@dataclass
+class UnitStatus:
+    """Freshness of one unit (a stage, for one video or for the project)."""
+
+    stage: str
+    video: str | None
+    state: str  # fresh | stale | missing | running
+    reasons: list[str] = field(default_factory=list)
+
+    @property
+    def label(self) -> str:
+        return self.state + (f" ({'; '.join(self.reasons)})" if self.reasons else "")
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """Parse ``"I/N"`` (0-based I) into ``(I, N)``."""
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise RunError(f"--shard: expected I/N with integers, e.g. 0/4, got {text!r}") from None
+    if n < 1 or not 0 <= i < n:
+        raise RunError(f"--shard: need 0 <= I < N, got {text!r}")
+    return i, n
+
+
+def shard_videos(videos: Sequence[VideoSpec], shard: tuple[int, int]) -> list[VideoSpec]:
+    """Videos of shard ``I`` of ``N``: every N-th video in project order, starting at I.
+
+    The shards of one ``N`` partition the videos: each video is in exactly one.
+    """
+    i, n = shard
+    return list(videos[i::n])
+
+
+_source_hash_cache: dict[str, str] = {}
+
+
+def _module_files(name: str) -> list[Path]:
+    spec = importlib.util.find_spec(name)
+    if spec is None or spec.origin is None:
+        raise RunError(f"code module {name!r} of a stage cannot be found")
+    origin = Path(spec.origin)
+    if spec.submodule_search_locations:
+        return sorted(origin.parent.rglob("*.py"))
+    return [origin]
+
+
+def code_version(stage: Stage) -> dict[str, str]:
+    """Package version plus a hash of the stage's own source files."""
+    modules = stage.code or (stage.run.partition(":")[0],)
+    key = ",".join(modules)
+    if key not in _source_hash_cache:
+        parts = []
+        for m in modules:
+            for f in _module_files(m):
+                parts.append((m, f.name, hash_file(f)))
+        _source_hash_cache[key] = hash_text(canonical_json(parts))
+    return {"package": __version__, "source": _source_hash_cache[key]}
+
+
+def schema_hash(stage: Stage) -> str:
+    """Hash of the stage's artifact declarations (names, schemas, layout)."""
+    decl = [
+        (a.name, a.per_video, a.filename, str(a.schema), str(a.extra_columns))
+        for a in stage.artifacts
+    ]
+    return hash_text(canonical_json([MANIFEST_SCHEMA_VERSION, decl]))
+
+
+class Runner:
+    """Staleness checks and execution for one project and one list of stages."""
+
+    def __init__(self, project: Project, stages: Sequence[Stage] | None = None):
+        if stages is None:
+            from stages import STAGES
+
+            stages = STAGES
+        self.project = project
+        self.stages = {s.name: s for s in stages}
+        self.order = [s.name for s in stages]
+        for s in stages:
+            for u in s.upstream:
+                if u not in self.stages or self.order.index(u) >= self.order.index(s.name):
+                    raise RunError(f"stage {s.name!r}: upstream {u!r} must be declared before it")
+        project.workdir.mkdir(parents=True, exist_ok=True)
+        self.hashes = HashCache(project.workdir / ".input-hashes.json")
+        self._status: dict[tuple[str, str | None], UnitStatus] = {}
+
+    # ------------------------------------------------------------ units and manifests
+
+    def units(self, stage: Stage, videos: Sequence[VideoSpec] | None = None) -> list[str | None]:
+        """Video ids of the units of ``stage`` (``[None]`` for a global stage)."""
+        if not stage.per_video:
+            return [None]
+        return [v.id for v in (videos if videos is not None else self.project.videos)]
+
+    def manifest_path(self, stage: Stage, video: str | None) -> Path:
+        d = self.project.workdir / stage.name
+        return d / (f"{video}.manifest.json" if video is not None else "manifest.json")
+
+    def _marker(self, stage: Stage, video: str | None) -> Path:
+        return self.manifest_path(stage, video).with_suffix(".running")
+
+    def covered_videos(self, stage: Stage, video: str | None) -> list[VideoSpec]:
+        if video is not None:
+            return [self.project.video(video)]
+        return list(stage.videos(self.project))
+
+    def _inputs(self, stage: Stage, video: str | None) -> tuple[dict[str, str], list[str]]:
+        """Current hashes of everything the unit reads, and reasons it cannot be computed."""
+        inputs: dict[str, str] = {}
+        problems: list[str] = []
+        covered = self.covered_videos(stage, video)
+        for name in stage.upstream:
+            up = self.stages[name]
+            up_units = self.units(up, covered)
+            for uv in up_units:
+                st = self.status(up, uv)
+                tag = name if uv is None else f"{name}/{uv}"
+                if st.state != "fresh":
+                    problems.append(f"upstream {tag} is {st.state}")
+                    continue
+                man = read_manifest(self.manifest_path(up, uv)) or {}
+                for rec in man.get("outputs", []):
+                    inputs[rec["path"]] = current_hash(rec, self.project.workdir) or "missing"
+        for v in covered:
+            for p in stage.inputs(self.project, v):
+                p = Path(p)
+                if not p.exists():
+                    problems.append(f"input {p} does not exist")
+                    continue
+                inputs[f"input:{p}"] = self.hashes.hash(p)
+        return inputs, problems
+
+    def expected(self, stage: Stage, video: str | None) -> dict[str, Any]:
+        """What a fresh manifest of this unit must record (inputs filled in when computable)."""
+        config = stage_config(self.project, stage)
+        inputs, problems = self._inputs(stage, video)
+        return {
+            "schema_version": MANIFEST_SCHEMA_VERSION,
+            "schema": schema_hash(stage),
+            "params_hash": hash_text(canonical_json(config_dict(config))),
+            "code": code_version(stage),
+            "inputs": inputs,
+            "problems": problems,
+            "config": config,
+        }
+
+    def status(self, stage: Stage, video: str | None) -> UnitStatus:
+        """Freshness of one unit, memoised until something runs."""
+        key = (stage.name, video)
+        if key in self._status:
+            return self._status[key]
+        st = self._compute_status(stage, video)
+        self._status[key] = st
+        return st
+
+    def _compute_status(self, stage: Stage, video: str | None) -> UnitStatus:
+        man = read_manifest(self.manifest_path(stage, video))
+        marker = self._marker(stage, video)
+        if marker.exists():
+            info = read_manifest(marker) or {}
+            pid = info.get("pid")
+            alive = False
+            if isinstance(pid, int) and info.get("host") == os.uname().nodename:
+                try:
+                    os.kill(pid, 0)
+                    alive = True
+                except OSError:
+                    alive = False
+            if alive:
+                return UnitStatus(stage.name, video, "running", [f"pid {pid}"])
+            if info.get("failed"):
+                return UnitStatus(
+                    stage.name, video, "stale", [f"last run failed: {info['failed']}"]
+                )
+            return UnitStatus(
+                stage.name, video, "stale", [f"interrupted run started {info.get('started', '?')}"]
+            )
+        if man is None:
+            return UnitStatus(stage.name, video, "missing")
+        exp = self.expected(stage, video)
+        reasons = []
+        if man.get("schema_version") != exp["schema_version"] or man.get("schema") != exp["schema"]:
+            reasons.append("schema changed")
+        if man.get("params_hash") != exp["params_hash"]:
+            reasons.append("params changed")
+        if man.get("code") != exp["code"]:
+            reasons.append("code changed")
+        if exp["problems"]:
+            reasons.extend(exp["problems"])
+        elif man.get("inputs") != exp["inputs"]:
+            old, new = man.get("inputs") or {}, exp["inputs"]
+            changed = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+            reasons.append(
+                "upstream changed: " + ", ".join(changed[:3]) + ("..." if len(changed) > 3 else "")
+            )
+        for rec in man.get("outputs", []):
+            if current_hash(rec, self.project.workdir) != rec["hash"]:
+                reasons.append(f"output {rec['path']} modified or missing")
+                break
+        return UnitStatus(stage.name, video, "stale" if reasons else "fresh", reasons)
+
+    def invalidate(self) -> None:
+        """Forget memoised statuses (after a unit ran)."""
+        self._status.clear()
+
+    # ------------------------------------------------------------ running
+
+    @contextlib.contextmanager
+    def _lock(self, stage: Stage, video: str | None) -> Iterator[None]:
+        path = self.manifest_path(stage, video).with_suffix(".lock")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "a") as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise RunError(
+                    f"{stage.name}"
+                    + (f"/{video}" if video else "")
+                    + " is being run by another process"
+                ) from None
+            try:
+                yield
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
+    def run_unit(self, stage: Stage, video: str | None) -> dict[str, Any]:
+        """Run one unit now and write its manifest; returns the manifest."""
+        exp = self.expected(stage, video)
+        if exp["problems"]:
+            raise RunError(
+                f"cannot run {stage.name}"
+                + (f" for {video}" if video else "")
+                + ": "
+                + "; ".join(exp["problems"])
+            )
+        covered = self.covered_videos(stage, video)
+        ctx = StageContext(
+            self.project,
+            stage,
+            exp["config"],
+            self.stages,
+            video=self.project.video(video) if video is not None else None,
+            videos=covered,
+        )
+        with self._lock(stage, video):
+            started = datetime.now(UTC).isoformat()
+            marker = self._marker(stage, video)
+            atomic_write_json(
+                marker, {"pid": os.getpid(), "host": os.uname().nodename, "started": started}
+            )
+            t0 = time.perf_counter()
+            log.info("running %s%s", stage.name, f" [{video}]" if video else "")
+            try:
+                stage.function()(ctx)
+            except BaseException as exc:
+                # Keep the marker so the unit reads as stale, and say why.
+                atomic_write_json(
+                    marker, {"started": started, "failed": f"{type(exc).__name__}: {exc}"}
+                )
+                raise
+            seconds = time.perf_counter() - t0
+            self._check_outputs(stage, ctx, covered)
+            base = self.project.workdir
+            manifest = {
+                "schema_version": MANIFEST_SCHEMA_VERSION,
+                "schema": exp["schema"],
+                "stage": stage.name,
+                "video": video,
+                "params_hash": exp["params_hash"],
+                "params": json.loads(canonical_json(config_dict(exp["config"]))),
+                "code": exp["code"],
+                "inputs": exp["inputs"],
+                "outputs": [output_record(p, base) for p in sorted(ctx.outputs)],
+                "started": started,
+                "finished": datetime.now(UTC).isoformat(),
+                "seconds": round(seconds, 3),
+                "info": ctx.info,
+            }
+            atomic_write_json(self.manifest_path(stage, video), manifest)
+            marker.unlink(missing_ok=True)
+        self.hashes.save()
+        self.invalidate()
+        log.info("finished %s%s in %.1f s", stage.name, f" [{video}]" if video else "", seconds)
+        return manifest
+
+    def _check_outputs(self, stage: Stage, ctx: StageContext, covered: list[VideoSpec]) -> None:
+        for a in stage.artifacts:
+            if a.optional:
+                continue
+            ids = [v.id for v in covered] if a.per_video else [None]
+            for vid in ids:
+                p = ctx.out_dir / a.file_name(vid)
+                if p.resolve() not in ctx.outputs:
+                    raise RunError(f"stage {stage.name!r} did not write its artifact {p}")
+
+    def plan(
+        self,
+        stage: str | None = None,
+        from_: str | None = None,
+        until: str | None = None,
+        force: bool = False,
+        video: str | None = None,
+        shard: tuple[int, int] | None = None,
+    ) -> list[tuple[Stage, str | None, str]]:
+        """The units that a run would execute, each with the reason, in order.
+
+        Statuses of downstream units assume the upstream units listed before them will
+        re-run, so a dry run reports everything a real run would do.
+        """
+        names = self._selected(stage, from_, until)
+        videos = list(self.project.videos)
+        if video is not None:
+            videos = [self.project.video(video)]
+        if shard is not None:
+            videos = shard_videos(videos, shard)
+        restricted = video is not None or shard is not None
+        will_run: set[str] = set()
+        plan = []
+        for name in names:
+            st = self.stages[name]
+            if restricted and not st.per_video:
+                if stage == name:
+                    raise RunError(
+                        f"stage {name!r} works on the whole project: drop --video/--shard"
+                    )
+                log.info("skipping global stage %s under --video/--shard", name)
+                continue
+            for vid in self.units(st, videos):
+                status = self.status(st, vid)
+                forced = force or stage == name or from_ == name
+                upstream_runs = [u for u in st.upstream if u in will_run]
+                if forced:
+                    reason = "forced"
+                elif status.state != "fresh":
+                    reason = status.label
+                elif upstream_runs:
+                    reason = f"upstream {', '.join(upstream_runs)} will run"
+                else:
+                    continue
+                plan.append((st, vid, reason))
+                will_run.add(name)
+        return plan
+
+    def _selected(self, stage: str | None, from_: str | None, until: str | None) -> list[str]:
+        for opt, val in (("--stage", stage), ("--from", from_), ("--until", until)):
+            if val is not None and val not in self.stages:
+                raise RunError(f"{opt}: unknown stage {val!r}; stages: {', '.join(self.order)}")
+        if stage is not None:
+            return [stage]
+        lo = self.order.index(from_) if from_ else 0
+        hi = self.order.index(until) + 1 if until else len(self.order)
+        return self.order[lo:hi]
+
+    def run(self, stage: str | None = None, **kwargs: Any) -> list[dict[str, Any]]:
+        """Run what is stale (see :meth:`plan` for the options); returns the new manifests."""
+        if stage is not None:
+            st = self.stages[stage] if stage in self.stages else None
+            if st is not None:
+                for u in st.upstream:
+                    for vid in self.units(self.stages[u], self._restricted_videos(**kwargs)):
+                        s = self.status(self.stages[u], vid)
+                        if s.state != "fresh":
+                            tag = u if vid is None else f"{u}/{vid}"
+                            raise RunError(
+                                f"--stage {stage}: upstream stage {tag} is {s.label}; run it first "
+                                f"(bkind run {self.project.path.name} --until {u})"
+                            )
+        manifests = []
+        planned = self.plan(stage=stage, **kwargs)
+        for st, vid, reason in planned:
+            current = self.status(st, vid)
+            if reason.startswith("upstream") and current.state == "fresh":
+                continue  # the upstream re-run produced identical outputs
+            log.info("%s%s: %s", st.name, f" [{vid}]" if vid else "", reason)
+            manifests.append(self.run_unit(st, vid))
+        if not planned:
+            log.info("everything is fresh")
+        return manifests
+
+    def _restricted_videos(self, video=None, shard=None, **_: Any) -> list[VideoSpec]:
+        videos = list(self.project.videos)
+        if video is not None:
+            videos = [self.project.video(video)]
+        if shard is not None:
+            videos = shard_videos(videos, shard)
+        return videos
+
+    def status_table(self) -> list[UnitStatus]:
+        """Status of every unit of every stage, in pipeline order."""
+        out = []
+        for name in self.order:
+            st = self.stages[name]
+            for vid in self.units(st):
+                try:
+                    out.append(self.status(st, vid))
+                except ProjectError as exc:
+                    out.append(UnitStatus(name, vid, "stale", [str(exc)]))
+        return out
