@@ -281,6 +281,14 @@ class Runner:
                 + "; ".join(exp["problems"])
             )
         covered = self.covered_videos(stage, video)
+        from pipeline.distributed import dist_info
+
+        dist = dist_info()
+        if dist.enabled and not stage.distributed:
+            raise RunError(
+                f"stage {stage.name!r} does not run under torchrun (WORLD_SIZE={dist.world_size}); "
+                "use torchrun only with --stage discover"
+            )
         ctx = StageContext(
             self.project,
             stage,
@@ -289,6 +297,10 @@ class Runner:
             video=self.project.video(video) if video is not None else None,
             videos=covered,
         )
+        if not dist.is_main:
+            # Ranks > 0 compute; rank 0 alone writes the marker, outputs and manifest.
+            stage.function()(ctx)
+            return {}
         with self._lock(stage, video):
             started = datetime.now(UTC).isoformat()
             marker = self._marker(stage, video)
@@ -419,7 +431,9 @@ class Runner:
             if reason.startswith("upstream") and current.state == "fresh":
                 continue  # the upstream re-run produced identical outputs
             log.info("%s%s: %s", st.name, f" [{vid}]" if vid else "", reason)
-            manifests.append(self.run_unit(st, vid))
+            manifest = self.run_unit(st, vid)
+            if manifest:
+                manifests.append(manifest)
         if not planned:
             log.info("everything is fresh")
         return manifests

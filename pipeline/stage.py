@@ -87,6 +87,7 @@ class Stage:
     videos: Callable[[Project], list[VideoSpec]] = field(default=_all_videos)
     inputs: Callable[[Project, VideoSpec], list[Path]] = field(default=_no_inputs)
     description: str = ""
+    distributed: bool = False  # may run on every rank of a torchrun job
 
     def artifact(self, name: str) -> Artifact:
         """The declared artifact called ``name``."""
@@ -125,6 +126,9 @@ class StageContext:
         self.info: dict[str, Any] = {}
         self._stages = stages
         self._device: str | None = None
+        from pipeline.distributed import dist_info
+
+        self.dist = dist_info()
 
     @property
     def device(self) -> str:
@@ -140,6 +144,11 @@ class StageContext:
                     raise RuntimeError(f"{self.project.path}: device: cuda, but no GPU is visible")
                 self._device = "cuda" if available else "cpu"
         return self._device
+
+    @property
+    def is_main(self) -> bool:
+        """Whether this process writes outputs (always, except ranks > 0 under torchrun)."""
+        return self.dist.is_main
 
     def _video_id(self, artifact: Artifact, video_id: str | None) -> str | None:
         if artifact.per_video and video_id is None and self.video is not None:
