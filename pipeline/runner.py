@@ -156,7 +156,7 @@ class Runner:
         inputs: dict[str, str] = {}
         problems: list[str] = []
         covered = self.covered_videos(stage, video)
-        for name in stage.upstream:
+        for name in self.active_upstream(stage):
             up = self.stages[name]
             up_units = self.units(up, covered)
             for uv in up_units:
@@ -245,6 +245,25 @@ class Runner:
                 reasons.append(f"output {rec['path']} modified or missing")
                 break
         return UnitStatus(stage.name, video, "stale" if reasons else "fresh", reasons)
+
+    def active_upstream(self, stage: Stage) -> tuple[str, ...]:
+        """Upstream stages that ``stage`` reads with the project's settings."""
+        return stage.upstream_for(stage_config(self.project, stage))
+
+    def prune(self, names: list[str]) -> list[str]:
+        """Drop stages that no selected stage reads with the project's settings.
+
+        A stage is kept when no selected stage declares it upstream (it is an end product)
+        or when a kept stage actually reads it; so discovery is skipped when, for example,
+        features come from ground-truth keypoints and evaluation does not score keypoints.
+        """
+        kept: set[str] = set()
+        for name in reversed(names):
+            declared_by = [n for n in names if name in self.stages[n].upstream]
+            read_by = [n for n in kept if name in self.active_upstream(self.stages[n])]
+            if not declared_by or read_by:
+                kept.add(name)
+        return [n for n in names if n in kept]
 
     def invalidate(self) -> None:
         """Forget memoised statuses (after a unit ran)."""
@@ -387,7 +406,7 @@ class Runner:
             for vid in self.units(st, videos):
                 status = self.status(st, vid)
                 forced = force or stage == name or from_ == name
-                upstream_runs = [u for u in st.upstream if u in will_run]
+                upstream_runs = [u for u in self.active_upstream(st) if u in will_run]
                 if forced:
                     reason = "forced"
                 elif status.state != "fresh":
@@ -408,14 +427,14 @@ class Runner:
             return [stage]
         lo = self.order.index(from_) if from_ else 0
         hi = self.order.index(until) + 1 if until else len(self.order)
-        return self.order[lo:hi]
+        return self.prune(self.order[lo:hi])
 
     def run(self, stage: str | None = None, **kwargs: Any) -> list[dict[str, Any]]:
         """Run what is stale (see :meth:`plan` for the options); returns the new manifests."""
         if stage is not None:
             st = self.stages[stage] if stage in self.stages else None
             if st is not None:
-                for u in st.upstream:
+                for u in self.active_upstream(st):
                     for vid in self.units(self.stages[u], self._restricted_videos(**kwargs)):
                         s = self.status(self.stages[u], vid)
                         if s.state != "fresh":

@@ -88,6 +88,23 @@ class Stage:
     inputs: Callable[[Project, VideoSpec], list[Path]] = field(default=_no_inputs)
     description: str = ""
     distributed: bool = False  # may run on every rank of a torchrun job
+    needs: Callable[[Any], tuple[str, ...]] | None = None
+
+    def upstream_for(self, config: Any) -> tuple[str, ...]:
+        """The upstream stages this stage reads with ``config`` (a subset of ``upstream``).
+
+        ``needs`` lets a setting switch an upstream off, e.g. features computed from
+        ground-truth keypoints do not need discovered keypoints.
+        """
+        if self.needs is None:
+            return self.upstream
+        active = tuple(self.needs(config))
+        extra = set(active) - set(self.upstream)
+        if extra:
+            raise ValueError(
+                f"stage {self.name!r}: needs() names undeclared upstream {sorted(extra)}"
+            )
+        return active
 
     def artifact(self, name: str) -> Artifact:
         """The declared artifact called ``name``."""
@@ -161,7 +178,7 @@ class StageContext:
         return self.out_dir / a.file_name(self._video_id(a, video_id))
 
     def _upstream(self, stage: str) -> Stage:
-        if stage not in self.stage.upstream:
+        if stage not in self.stage.upstream_for(self.config):
             raise ArtifactError(
                 f"stage {self.stage.name!r} reads {stage!r}, which it does not declare upstream"
             )

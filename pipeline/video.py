@@ -1,17 +1,33 @@
 """Frame-exact, streaming video reading: video files through OpenCV, or folders of frames.
 
 Row ``frame = i`` of every table is the i-th decoded frame of the video, counting from 0.
+Frames are decoded in order (never by seeking), because seeking in compressed streams is not
+frame-exact; only :func:`sample_frames`, which feeds statistics such as a background median,
+seeks, and it says so.
+
+When a video file is read to its end, the number of decoded frames is compared with the
+count the container reports. Fewer decoded frames than announced means a truncated or corrupt
+file: by default that is a :class:`VideoError` naming the file and the last good frame
+(``on_mismatch="warn"`` logs it instead). More decoded frames than announced only means the
+container's count was an estimate; it is logged.
 """
 
 from __future__ import annotations
 
+import logging
+import queue
+import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
+log = logging.getLogger(__name__)
+
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".wmv")
 
 
 class VideoError(ValueError):
@@ -20,7 +36,12 @@ class VideoError(ValueError):
 
 @dataclass(frozen=True)
 class VideoInfo:
-    """Basic properties of a video (or frame folder)."""
+    """Basic properties of a video (or frame folder).
+
+    ``n_frames`` is the container's count for a video file (an estimate for some formats;
+    :func:`count_frames` decodes to get the exact number) and the number of image files for a
+    frame folder.
+    """
 
     path: Path
     n_frames: int
@@ -67,7 +88,7 @@ def probe(path: str | Path, fps: float | None = None) -> VideoInfo:
     cap = cv2.VideoCapture(str(path))
     try:
         if not cap.isOpened():
-            raise VideoError(f"{path}: cannot open video")
+            raise VideoError(f"{path}: cannot open video (unreadable, corrupt or unsupported)")
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         rate = fps or cap.get(cv2.CAP_PROP_FPS) or 30.0
         w = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
@@ -79,43 +100,160 @@ def probe(path: str | Path, fps: float | None = None) -> VideoInfo:
     return VideoInfo(path, n, float(rate), w, h)
 
 
+def _check_count(path: Path, decoded: int, reported: int, on_mismatch: str) -> None:
+    """Compare the decoded frame count of a full pass with the container's count."""
+    if decoded == reported or reported <= 0:
+        return
+    if decoded < reported:
+        msg = (
+            f"{path}: decoded only {decoded} of the {reported} frames the container reports; "
+            f"last good frame {decoded - 1}: the file is truncated or corrupt after it"
+        )
+        if on_mismatch == "error":
+            raise VideoError(msg)
+        log.warning("%s (continuing with %d frames)", msg, decoded)
+    else:
+        log.info(
+            "%s: decoded %d frames, the container reported %d (an estimate); using %d",
+            path,
+            decoded,
+            reported,
+            decoded,
+        )
+
+
 def iter_frames(
-    path: str | Path, start: int = 0, stop: int | None = None, gray: bool = False
+    path: str | Path,
+    start: int = 0,
+    stop: int | None = None,
+    gray: bool = False,
+    on_mismatch: Literal["error", "warn"] = "error",
 ) -> Iterator[tuple[int, np.ndarray]]:
     """Yield ``(frame_index, image)`` for frames ``start <= i < stop``, one at a time.
 
-    Images are RGB ``uint8`` (H, W, 3), or (H, W) with ``gray=True``. Memory does not grow
-    with the video's length.
+    Parameters
+    ----------
+    path
+        Video file or folder of frames (sorted by file name).
+    start, stop
+        Frame range; frames before ``start`` are decoded and dropped (frame-exact).
+    gray
+        Yield (H, W) grayscale instead of (H, W, 3) RGB ``uint8`` images.
+    on_mismatch
+        What to do when a pass to the end of a video file decodes fewer frames than the
+        container reports (see the module docstring).
+
+    Raises
+    ------
+    VideoError
+        The video cannot be opened, a frame cannot be decoded (naming the last good frame),
+        frames of a folder differ in size, or (``on_mismatch="error"``) the file ends early.
+
+    Notes
+    -----
+    Memory does not grow with the video's length.
     """
     import cv2
 
     path = Path(path)
     if path.is_dir():
         files = _frame_files(path)
+        shape = None
         for i in range(start, len(files) if stop is None else min(stop, len(files))):
-            yield i, _read_image(files[i], gray)
+            img = _read_image(files[i], gray)
+            if shape is None:
+                shape = img.shape[:2]
+            elif img.shape[:2] != shape:
+                raise VideoError(
+                    f"{files[i]}: frame {i} is {img.shape[1]}x{img.shape[0]}, earlier frames of "
+                    f"{path} are {shape[1]}x{shape[0]}"
+                )
+            yield i, img
         return
+    if not path.is_file():
+        raise VideoError(f"{path}: video does not exist")
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
-        raise VideoError(f"{path}: cannot open video")
+        raise VideoError(f"{path}: cannot open video (unreadable, corrupt or unsupported)")
     try:
+        reported = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         i = 0
         # Decode (not seek) up to ``start``: seeking in compressed streams is not frame-exact.
         while stop is None or i < stop:
-            ok = cap.grab()
-            if not ok:
+            if not cap.grab():
+                if stop is None or i < stop:
+                    _check_count(path, i, reported, on_mismatch)
                 break
             if i >= start:
                 ok, img = cap.retrieve()
-                if not ok:
+                if not ok or img is None:
                     raise VideoError(f"{path}: cannot decode frame {i} (last good frame {i - 1})")
-                if gray:
-                    yield i, cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-                else:
-                    yield i, cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+                if img.ndim == 2:
+                    img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+                yield i, cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if gray else cv2.COLOR_BGR2RGB)
             i += 1
     finally:
         cap.release()
+
+
+def prefetch(iterator: Iterator, size: int = 8) -> Iterator:
+    """Run ``iterator`` in a background thread, keeping up to ``size`` items ready.
+
+    OpenCV releases the GIL while decoding, so decoding the next frames overlaps with the
+    consumer's work on the current one. Exceptions of the producer are re-raised in the
+    consumer; memory is bounded by ``size`` items.
+    """
+    q: queue.Queue = queue.Queue(maxsize=size)
+    done = object()
+    stop = threading.Event()
+
+    def produce() -> None:
+        try:
+            for item in iterator:
+                while not stop.is_set():
+                    try:
+                        q.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put(done)
+        except BaseException as exc:  # re-raised in the consumer
+            q.put(exc)
+
+    thread = threading.Thread(target=produce, daemon=True, name="frame-prefetch")
+    thread.start()
+    try:
+        while True:
+            item = q.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+
+
+def count_frames(path: str | Path) -> int:
+    """Exact number of frames, by decoding a video file to its end (no colour conversion)."""
+    import cv2
+
+    path = Path(path)
+    if path.is_dir():
+        return len(_frame_files(path))
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise VideoError(f"{path}: cannot open video (unreadable, corrupt or unsupported)")
+    try:
+        n = 0
+        while cap.grab():
+            n += 1
+    finally:
+        cap.release()
+    return n
 
 
 def read_frames(path: str | Path, indices: Sequence[int], gray: bool = False) -> np.ndarray:
@@ -126,11 +264,103 @@ def read_frames(path: str | Path, indices: Sequence[int], gray: bool = False) ->
     wanted = sorted(set(int(i) for i in indices))
     if not wanted:
         raise ValueError("read_frames: no indices given")
+    if wanted[0] < 0:
+        raise ValueError(f"read_frames: negative frame index {wanted[0]}")
     got: dict[int, np.ndarray] = {}
+    want = set(wanted)
     for i, img in iter_frames(path, wanted[0], wanted[-1] + 1, gray):
-        if i in wanted:
+        if i in want:
             got[i] = img
     missing = [i for i in wanted if i not in got]
     if missing:
         raise VideoError(f"{path}: frames {missing[:5]} not found (video has fewer frames)")
     return np.stack([got[int(i)] for i in indices])
+
+
+def sample_frames(path: str | Path, n: int, gray: bool = True) -> np.ndarray:
+    """About ``n`` frames spread evenly over the whole video, as an array (n', H, W[, 3]).
+
+    For statistics (a background median, an intensity threshold), not for per-frame
+    results. On a video file it either seeks to each sample (not guaranteed frame-exact) or
+    decodes the whole file without colour conversion, keeping the samples, whichever the
+    first two seeks predict to be faster: seeking costs a decode from the previous key
+    frame, so it wins for long videos and loses for short ones with sparse key frames.
+    """
+    import time
+
+    import cv2
+
+    path = Path(path)
+    info = probe(path)
+    total = info.n_frames if info.n_frames > 0 else count_frames(path)
+    if total <= 0:
+        raise VideoError(f"{path}: video has no frames")
+    idx = [int(i) for i in np.unique(np.linspace(0, total - 1, min(n, total)).round())]
+    if path.is_dir():
+        files = _frame_files(path)
+        return np.stack([_read_image(files[i], gray) for i in idx])
+    code = cv2.COLOR_BGR2GRAY if gray else cv2.COLOR_BGR2RGB
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise VideoError(f"{path}: cannot open video (unreadable, corrupt or unsupported)")
+    frames: list[np.ndarray] = []
+    try:
+        # Time a few sequential grabs and the first seeks, then pick the cheaper way.
+        t0 = time.perf_counter()
+        probe_grabs = min(10, total)
+        for _ in range(probe_grabs):
+            cap.grab()
+        t_grab = (time.perf_counter() - t0) / max(1, probe_grabs)
+        seek_ok = True
+        t0 = time.perf_counter()
+        for i in idx[: min(3, len(idx))]:
+            if not cap.set(cv2.CAP_PROP_POS_FRAMES, i):
+                seek_ok = False
+                break
+            ok, img = cap.read()
+            if not ok or img is None:
+                seek_ok = False
+                break
+            frames.append(cv2.cvtColor(img, code))
+        t_seek = (time.perf_counter() - t0) / max(1, len(frames))
+        rest = idx[len(frames) :]
+        if seek_ok and rest and t_seek * len(rest) < t_grab * (total - rest[0]):
+            for i in rest:
+                if not cap.set(cv2.CAP_PROP_POS_FRAMES, i):
+                    seek_ok = False
+                    break
+                ok, img = cap.read()
+                if not ok or img is None:
+                    seek_ok = False
+                    break
+                frames.append(cv2.cvtColor(img, code))
+            rest = [] if seek_ok else rest
+    finally:
+        cap.release()
+    if seek_ok and not rest:
+        return np.stack(frames)
+    return np.stack(_sequential_sample(path, idx, code))
+
+
+def _sequential_sample(path: Path, idx: list[int], code: int) -> list[np.ndarray]:
+    """Frames at ``idx`` by one sequential pass that converts only the frames kept."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise VideoError(f"{path}: cannot open video (unreadable, corrupt or unsupported)")
+    want = set(idx)
+    frames = []
+    try:
+        i = 0
+        while i <= idx[-1] and cap.grab():
+            if i in want:
+                ok, img = cap.retrieve()
+                if ok and img is not None:
+                    frames.append(cv2.cvtColor(img, code))
+            i += 1
+    finally:
+        cap.release()
+    if not frames:
+        raise VideoError(f"{path}: no frame could be decoded")
+    return frames

@@ -222,3 +222,33 @@ def test_corrupt_upstream_parquet_reported_with_path(toy_project):
         runner(toy_project).run(stage="total")
     st = {(s.stage, s.video): s for s in runner(toy_project).status_table()}
     assert "output count/a.parquet modified or missing" in st[("count", "a")].label
+
+
+def test_stage_that_no_setting_needs_is_skipped(toy_project):
+    from dataclasses import dataclass
+
+    from pipeline.stage import Artifact, Stage
+    from tests.pipeline.toy_stages import COUNT, COUNT_SCHEMA
+
+    @dataclass(frozen=True)
+    class UseConfig:
+        use_double: bool = True
+        factor: int = 1
+
+    double_user = Stage(
+        "user",
+        ("count", "double"),
+        True,
+        UseConfig,
+        (Artifact("", COUNT_SCHEMA),),
+        run="tests.pipeline.toy_stages:double",
+        code=("tests.pipeline.toy_stages",),
+        needs=lambda c: ("count", "double") if c.use_double else ("count",),
+    )
+    stages = [COUNT, TOY_STAGES[2], double_user]
+    set_stage(toy_project, "user", use_double=False)
+    r = Runner(load_project(toy_project, stages=stages), stages=stages)
+    assert {m["stage"] for m in r.run()} == {"count", "user"}
+    set_stage(toy_project, "user", use_double=True)
+    r = Runner(load_project(toy_project, stages=stages), stages=stages)
+    assert [s.name for s, _, _ in r.plan()].count("double") == 3

@@ -1,0 +1,108 @@
+"""Export a project's discovered keypoints (the heatmaps stage) for the pose ecosystem.
+
+  bkind export PROJECT.yaml --format dlc-h5|dlc-csv|sleap-h5|video --out DIR [--video ID]
+
+Per video: DIR/<id>.dlc.h5 or DIR/<id>.dlc.csv (DeepLabCut: scorer / individuals / bodyparts /
+coords columns, confidence as likelihood), DIR/<id>.analysis.h5 (SLEAP analysis HDF5, the
+layout SLEAP writes), or DIR/<id>.overlay.mp4 (the video with each agent's keypoints in its own
+colour). These open in DeepLabCut, SLEAP, movement, SimBA and keypoint-moseq. Agents are named
+agent1..agentN and keypoints kp0..kpK-1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+FORMATS = {
+    "dlc-h5": ".dlc.h5",
+    "dlc-csv": ".dlc.csv",
+    "sleap-h5": ".analysis.h5",
+    "video": ".overlay.mp4",
+}
+HEATMAPS = "heatmaps"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("project", help="project YAML file")
+    parser.add_argument("--format", required=True, choices=list(FORMATS), help="output format")
+    parser.add_argument("--out", required=True, metavar="DIR", help="folder for the exported files")
+    parser.add_argument("--video", metavar="ID", help="only this video")
+
+
+def export_video(project, video, fmt: str, out_dir: Path, stages=None) -> Path:
+    """Export the heatmaps table of one video of ``project`` in format ``fmt``; return the file.
+
+    Parameters
+    ----------
+    project
+        The loaded :class:`~pipeline.config.Project`.
+    video
+        One of its :class:`~pipeline.config.VideoSpec`.
+    fmt
+        A key of :data:`FORMATS`.
+    out_dir
+        Folder for the file (created if needed).
+    stages
+        Stage declarations (default: the product's); the ``heatmaps`` one locates the table.
+    """
+    from pipeline.formats import pose_from_table
+    from pipeline.runner import RunError, Runner
+    from pipeline.store import read_table
+
+    runner = Runner(project, stages)
+    if HEATMAPS not in runner.stages:
+        raise RunError(f"{project.path}: this installation has no {HEATMAPS!r} stage to export")
+    stage = runner.stages[HEATMAPS]
+    state = runner.status(stage, video.id)
+    if state.state == "missing":
+        raise RunError(
+            f"{project.path}: video {video.id!r} has no keypoints yet; run "
+            f"`bkind run {project.path.name} --until {HEATMAPS}` first"
+        )
+    if state.state != "fresh":
+        log.warning(
+            "%s: exporting %s keypoints of %s (%s)",
+            project.path.name,
+            state.state,
+            video.id,
+            state.label,
+        )
+    artifact = stage.artifact("")
+    table = read_table(project.workdir / stage.name / artifact.file_name(video.id), artifact.spec)
+    pose = pose_from_table(table, video.id)
+    out = Path(out_dir) / f"{video.id}{FORMATS[fmt]}"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if fmt in ("dlc-h5", "dlc-csv"):
+        from pipeline.formats.dlc import write_dlc
+
+        return write_dlc(out, pose)
+    if fmt == "sleap-h5":
+        from pipeline.formats.sleap import write_analysis_h5
+
+        return write_analysis_h5(
+            out, pose, video_path=str(video.path), labels_path=str(project.path)
+        )
+    from pipeline.formats.overlay_video import write_overlay
+
+    return write_overlay(video.path, pose, out, fps=video.fps)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pipeline.config import load_project
+    from pipeline.formats import FormatError
+
+    project = load_project(args.project)
+    videos = [project.video(args.video)] if args.video else list(project.videos)
+    try:
+        for v in videos:
+            path = export_video(project, v, args.format, Path(args.out))
+            print(f"{v.id}: {path}")
+    except (FormatError, ImportError, OSError) as exc:
+        log.error("%s", exc)
+        return 1
+    return 0

@@ -1,0 +1,495 @@
+"""Readers and writers of the ecosystem's pose and behaviour formats.
+
+One module per external format (:mod:`~pipeline.formats.calms21`,
+:mod:`~pipeline.formats.flyvsfly`, :mod:`~pipeline.formats.sleap`,
+:mod:`~pipeline.formats.dlc`, :mod:`~pipeline.formats.overlay_video`). They all meet in two
+places defined here:
+
+* :class:`Pose`, a dense array of keypoints ``(n_frames, n_agents, n_keypoints, 2)`` with names
+  and optional per-point scores: what every reader returns and every writer takes;
+* :func:`write_project`, which turns imported videos into the canonical project layout::
+
+      PROJECT_DIR/project.yaml
+      PROJECT_DIR/gt/<video>.keypoints.parquet   (the keypoints_gt contract)
+      PROJECT_DIR/labels/<video>.parquet         (the labels contract)
+      PROJECT_DIR/sources.csv                    (video id -> source file / sequence name)
+
+Canonical keypoint tables are *rectangular*: one row per frame x agent x keypoint, with NaN
+coordinates and ``visible = False`` where the source has no point, so that a reader can reshape
+them without a join. Agents are integers 1..N in the order the source lists its animals.
+Label tables hold one row per (frame, behaviour) for every behaviour other than ``other``
+(frames without a row are ``other``, as the contract says); a frame may carry several
+behaviours when the source annotates several at once (Fly vs. Fly).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.store import TableSpec, atomic_path, write_table
+
+log = logging.getLogger(__name__)
+
+FORMATS = ("calms21", "flyvsfly", "sleap", "dlc")
+"""The source formats ``bkind import`` understands."""
+
+KEYPOINTS_GT = TableSpec(
+    pa.schema(
+        [
+            ("video_id", pa.string()),
+            ("frame", pa.int32()),
+            ("agent", pa.int16()),
+            ("keypoint", pa.string()),
+            ("x", pa.float32()),
+            ("y", pa.float32()),
+            ("visible", pa.bool_()),
+        ]
+    )
+)
+"""The keypoints_gt table the importers write (agent as int 1..N)."""
+
+LABELS = TableSpec(
+    pa.schema([("video_id", pa.string()), ("frame", pa.int32()), ("behavior", pa.string())])
+)
+"""The behaviour-labels table the importers write."""
+
+BACKGROUND = "other"
+"""The behaviour name of unlabelled frames (no row in a labels table)."""
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+class FormatError(ValueError):
+    """A source file is missing, truncated or not in the layout its format promises."""
+
+
+@dataclass
+class Pose:
+    """Dense keypoints of one video.
+
+    Attributes
+    ----------
+    xy
+        ``(n_frames, n_agents, n_keypoints, 2)`` float, pixels of the video frame; NaN where a
+        point is missing. Row ``i`` is video frame ``frames[i]``.
+    keypoint_names
+        One name per keypoint, as the source spells them.
+    agent_names
+        One name per agent (track / individual / mouse), in agent order 1..N.
+    frames
+        ``(n_frames,)`` int video frame indices; ``None`` means ``0..n_frames-1``.
+    scores
+        ``(n_frames, n_agents, n_keypoints)`` per-point confidence, or ``None``.
+    """
+
+    xy: np.ndarray
+    keypoint_names: list[str]
+    agent_names: list[str]
+    frames: np.ndarray | None = None
+    scores: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.xy = np.asarray(self.xy, dtype=np.float64)
+        if self.xy.ndim != 4 or self.xy.shape[-1] != 2:
+            raise ValueError(f"Pose.xy must be (frames, agents, keypoints, 2), got {self.xy.shape}")
+        n_frames, n_agents, n_kp, _ = self.xy.shape
+        if len(self.keypoint_names) != n_kp:
+            raise ValueError(f"{len(self.keypoint_names)} keypoint names for {n_kp} keypoints")
+        if len(self.agent_names) != n_agents:
+            raise ValueError(f"{len(self.agent_names)} agent names for {n_agents} agents")
+        self.frames = (
+            np.arange(n_frames, dtype=np.int64)
+            if self.frames is None
+            else np.asarray(self.frames, dtype=np.int64)
+        )
+        if self.frames.shape != (n_frames,):
+            raise ValueError(f"Pose.frames must have shape ({n_frames},), got {self.frames.shape}")
+        if self.scores is not None:
+            self.scores = np.asarray(self.scores, dtype=np.float64)
+            if self.scores.shape != self.xy.shape[:3]:
+                raise ValueError(
+                    f"Pose.scores must have shape {self.xy.shape[:3]}, got {self.scores.shape}"
+                )
+
+    @property
+    def n_frames(self) -> int:
+        return self.xy.shape[0]
+
+    @property
+    def n_agents(self) -> int:
+        return self.xy.shape[1]
+
+    @property
+    def n_keypoints(self) -> int:
+        return self.xy.shape[2]
+
+    def dense_frames(self) -> Pose:
+        """The same pose with one row per frame ``0..max(frames)`` (NaN where absent).
+
+        The SLEAP analysis layout and DeepLabCut's per-frame tables index rows by video frame,
+        so sparse frames are spread out before writing.
+        """
+        n = int(self.frames.max()) + 1 if self.n_frames else 0
+        if self.n_frames == n and np.array_equal(self.frames, np.arange(n)):
+            return self
+        if self.frames.min(initial=0) < 0:
+            raise ValueError(f"negative frame index {int(self.frames.min())}")
+        xy = np.full((n, self.n_agents, self.n_keypoints, 2), np.nan)
+        xy[self.frames] = self.xy
+        scores = None
+        if self.scores is not None:
+            scores = np.full((n, self.n_agents, self.n_keypoints), np.nan)
+            scores[self.frames] = self.scores
+        return Pose(xy, list(self.keypoint_names), list(self.agent_names), None, scores)
+
+    def keypoints_table(self, video_id: str, visible: np.ndarray | None = None) -> pa.Table:
+        """The canonical keypoints_gt table of this pose (one row per frame x agent x keypoint).
+
+        Parameters
+        ----------
+        video_id
+            Value of the ``video_id`` column.
+        visible
+            ``(n_frames, n_agents, n_keypoints)`` bool; default: where both coordinates are finite.
+            A point is never visible where its coordinates are NaN.
+        """
+        finite = np.isfinite(self.xy).all(axis=-1)
+        vis = finite if visible is None else (np.asarray(visible, dtype=bool) & finite)
+        n_f, n_a, n_k = self.xy.shape[:3]
+        frame = np.repeat(self.frames.astype(np.int32), n_a * n_k)
+        agent = np.tile(np.repeat(np.arange(1, n_a + 1, dtype=np.int16), n_k), n_f)
+        names = np.tile(np.arange(n_k), n_f * n_a)
+        keypoint = pa.DictionaryArray.from_arrays(
+            pa.array(names, pa.int32()), pa.array(self.keypoint_names, pa.string())
+        ).cast(pa.string())
+        xy = self.xy.reshape(-1, 2).astype(np.float32)
+        return pa.table(
+            {
+                "video_id": pa.array([video_id] * len(frame), pa.string()),
+                "frame": pa.array(frame, pa.int32()),
+                "agent": pa.array(agent, pa.int16()),
+                "keypoint": keypoint,
+                "x": pa.array(xy[:, 0], pa.float32()),
+                "y": pa.array(xy[:, 1], pa.float32()),
+                "visible": pa.array(vis.reshape(-1), pa.bool_()),
+            }
+        )
+
+
+def pose_from_table(table: Any, video_id: str | None = None) -> Pose:
+    """Build a :class:`Pose` from a long keypoints table (keypoints_gt or heatmaps contract).
+
+    Parameters
+    ----------
+    table
+        pandas DataFrame or Arrow table with ``frame``, ``agent``, ``keypoint``, ``x``, ``y``
+        and optionally ``confidence`` (used as the per-point score).
+    video_id
+        Keep only rows of this video (when the table has a ``video_id`` column).
+
+    Returns
+    -------
+    Pose
+        Frames ``0..max(frame)`` (rows for absent frames are NaN), agents and keypoints in
+        sorted order; agent names ``agent<N>``, keypoint names ``kp<K>`` for integer keypoint ids
+        and the names themselves for string ones.
+    """
+    df = table.to_pandas() if isinstance(table, pa.Table) else table
+    missing = [c for c in ("frame", "agent", "keypoint", "x", "y") if c not in df.columns]
+    if missing:
+        raise FormatError(f"keypoint table lacks column(s) {', '.join(missing)}")
+    if video_id is not None and "video_id" in df.columns:
+        df = df[df["video_id"] == video_id]
+    if df.empty:
+        raise FormatError(
+            f"keypoint table has no rows{f' for video {video_id!r}' if video_id else ''}"
+        )
+    agents = np.sort(df["agent"].unique())
+    keypoints = np.sort(df["keypoint"].unique())
+    n_frames = int(df["frame"].max()) + 1
+    a_idx = np.searchsorted(agents, df["agent"].to_numpy())
+    k_idx = np.searchsorted(keypoints, df["keypoint"].to_numpy())
+    f_idx = df["frame"].to_numpy().astype(np.int64)
+    xy = np.full((n_frames, len(agents), len(keypoints), 2), np.nan)
+    xy[f_idx, a_idx, k_idx, 0] = df["x"].to_numpy()
+    xy[f_idx, a_idx, k_idx, 1] = df["y"].to_numpy()
+    scores = None
+    if "confidence" in df.columns:
+        scores = np.full((n_frames, len(agents), len(keypoints)), np.nan)
+        scores[f_idx, a_idx, k_idx] = df["confidence"].to_numpy()
+    kp_names = [f"kp{int(k)}" if np.issubdtype(type(k), np.integer) else str(k) for k in keypoints]
+    agent_names = [
+        f"agent{int(a)}" if np.issubdtype(type(a), np.integer) else str(a) for a in agents
+    ]
+    return Pose(xy, kp_names, agent_names, None, scores)
+
+
+def sanitize_video_id(name: str, taken: set[str] | None = None) -> str:
+    """A deterministic safe video id (``[A-Za-z0-9._-]+``, no leading dot) for ``name``.
+
+    Runs of other characters become ``_``; leading dots are dropped. If the id is already in
+    ``taken``, ``-2``, ``-3``, ... is appended; the result is added to ``taken``.
+    """
+    vid = _UNSAFE.sub("_", str(name)).lstrip(".")
+    if not vid.strip("_"):
+        vid = "video"
+    if taken is not None:
+        base, n = vid, 2
+        while vid in taken:
+            vid = f"{base}-{n}"
+            n += 1
+        taken.add(vid)
+    return vid
+
+
+def labels_table(video_id: str, frames: np.ndarray, behaviors: Sequence[str]) -> pa.Table:
+    """A labels table from parallel arrays of frame indices and behaviour names.
+
+    Rows whose behaviour is :data:`BACKGROUND` are dropped; duplicates are removed; rows are
+    sorted by frame and behaviour.
+    """
+    frames = np.asarray(frames, dtype=np.int64)
+    behaviors = np.asarray(behaviors, dtype=object)
+    keep = behaviors != BACKGROUND
+    pairs = sorted(set(zip(frames[keep].tolist(), behaviors[keep].tolist(), strict=True)))
+    return pa.table(
+        {
+            "video_id": pa.array([video_id] * len(pairs), pa.string()),
+            "frame": pa.array([p[0] for p in pairs], pa.int32()),
+            "behavior": pa.array([p[1] for p in pairs], pa.string()),
+        }
+    )
+
+
+@dataclass
+class ImportedVideo:
+    """One video of an import, ready to be written into a project.
+
+    Attributes
+    ----------
+    id
+        Safe video id.
+    path
+        The video file or frame folder.
+    split
+        ``train`` or ``test``.
+    source
+        Where the data came from (file, and sequence name where there is one); goes to
+        ``sources.csv`` and the YAML header.
+    keypoints
+        keypoints_gt table, or ``None``.
+    labels
+        labels table, or ``None`` (no behaviour annotation).
+    fps
+        Frame rate to record in the YAML (``None``: read from the container).
+    """
+
+    id: str
+    path: Path
+    split: str
+    source: str
+    keypoints: pa.Table | None = None
+    labels: pa.Table | None = None
+    fps: float | None = None
+
+
+def _yaml_path(path: Path, base: Path) -> str:
+    """``path`` relative to ``base`` when it lies inside it, else absolute."""
+    path = Path(path).resolve()
+    base = base.resolve()
+    try:
+        return path.relative_to(base).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def write_project(
+    out_dir: str | Path,
+    videos: Sequence[ImportedVideo],
+    agents: int,
+    stages: dict[str, dict[str, Any]] | None = None,
+    header: Sequence[str] = (),
+) -> Path:
+    """Write imported videos into the canonical project layout under ``out_dir``.
+
+    An existing ``project.yaml`` there is merged: videos with the same id are replaced, others
+    kept; its ``stages`` and ``workdir`` are kept (the importer's ``stages`` only seed a new
+    project), and ``agents`` becomes the larger of the two. Every file is written atomically.
+
+    Parameters
+    ----------
+    out_dir
+        The project folder (created if needed).
+    videos
+        The videos to write.
+    agents
+        Agents per video in this import.
+    stages
+        Stage settings for a new project (the dataset's published settings).
+    header
+        Comment lines for the top of the YAML (e.g. the label vocabulary).
+
+    Returns
+    -------
+    Path
+        The ``project.yaml``.
+    """
+    import yaml
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    yaml_path = out / "project.yaml"
+    doc: dict[str, Any] = {"workdir": "runs", "agents": int(agents), "device": "auto", "videos": []}
+    if stages:
+        doc["stages"] = stages
+    if yaml_path.is_file():
+        try:
+            old = yaml.safe_load(yaml_path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise FormatError(
+                f"{yaml_path}: existing project file is not valid YAML: {exc}"
+            ) from exc
+        if not isinstance(old, dict):
+            raise FormatError(f"{yaml_path}: existing project file is not a mapping")
+        log.info("merging into existing %s (its stages and workdir are kept)", yaml_path)
+        doc = dict(old)
+        doc["agents"] = max(int(old.get("agents", agents)), int(agents))
+        doc.setdefault("videos", [])
+        doc.setdefault("workdir", "runs")
+    new_ids = {v.id for v in videos}
+    entries = [v for v in (doc.get("videos") or []) if v.get("id") not in new_ids]
+    sources = _read_sources(out / "sources.csv", keep=lambda vid: vid not in new_ids)
+
+    for v in videos:
+        entry: dict[str, Any] = {"id": v.id, "path": _yaml_path(v.path, out), "split": v.split}
+        if v.fps is not None:
+            entry["fps"] = float(v.fps)
+        if v.labels is not None:
+            p = out / "labels" / f"{v.id}.parquet"
+            write_table(p, v.labels, LABELS)
+            entry["labels"] = _yaml_path(p, out)
+        if v.keypoints is not None:
+            p = out / "gt" / f"{v.id}.keypoints.parquet"
+            write_table(p, v.keypoints, KEYPOINTS_GT)
+            entry["keypoints_gt"] = _yaml_path(p, out)
+        entries.append(entry)
+        sources.append({"video_id": v.id, "source": v.source})
+    doc["videos"] = entries
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=["video_id", "source"], lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(sources)
+    with atomic_path(out / "sources.csv") as tmp:
+        tmp.write_text(buf.getvalue())
+
+    lines = ["# bkind-multi project written by `bkind import`."]
+    lines += [f"# {h}" for h in header]
+    lines.append("# Video ids -> source files and sequence names: sources.csv")
+    text = "\n".join(lines) + "\n" + yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
+    with atomic_path(yaml_path) as tmp:
+        tmp.write_text(text)
+    log.info("wrote %s (%d videos)", yaml_path, len(entries))
+    return yaml_path
+
+
+def _read_sources(path: Path, keep) -> list[dict[str, str]]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as fh:
+        return [r for r in csv.DictReader(fh) if keep(r.get("video_id"))]
+
+
+def require_file(path: str | Path, what: str) -> Path:
+    """``path`` as a Path if it is an existing file, else a :class:`FormatError` naming it."""
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise FormatError(f"{path}: {what} does not exist")
+    return path
+
+
+def video_stem_matches(folder: Path, stem: str) -> Path | None:
+    """The video file ``stem.<ext>`` or frame folder ``stem/`` in ``folder``, if present."""
+    for ext in (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".MP4", ".AVI"):
+        p = folder / f"{stem}{ext}"
+        if p.is_file():
+            return p
+    p = folder / stem
+    if p.is_dir() and any(
+        f.suffix.lower() in (".png", ".jpg", ".jpeg") for f in p.iterdir() if f.is_file()
+    ):
+        return p
+    return None
+
+
+def import_pose(
+    pose: Pose,
+    src: Path,
+    video: str | Path,
+    out_dir: str | Path,
+    video_id: str | None,
+    split: str,
+    stages: dict | None,
+    kind: str,
+    source: str | None = None,
+) -> Path:
+    """Write one video with ``pose`` as its ground truth into a project (SLEAP and DLC imports).
+
+    Parameters
+    ----------
+    pose
+        The video's keypoints (agents already selected).
+    src
+        The file they came from (recorded in ``sources.csv``).
+    video
+        The video file or frame folder.
+    out_dir
+        The project folder (created, or merged into).
+    video_id
+        Safe id for the video; default: the sanitised file stem of ``video``.
+    split
+        ``train`` or ``test``.
+    stages
+        Stage settings for a new project.
+    kind
+        Format name for the YAML header comment.
+    source
+        What to record in ``sources.csv`` (default: the absolute path of ``src``).
+
+    Returns
+    -------
+    Path
+        The ``project.yaml``.
+    """
+    video = Path(video).expanduser()
+    if not video.exists():
+        raise FormatError(f"{video}: video file or frame folder does not exist")
+    if split not in ("train", "test"):
+        raise FormatError(f"split must be 'train' or 'test', got {split!r}")
+    vid = sanitize_video_id(video_id or video.stem)
+    if video_id is not None and vid != video_id:
+        raise FormatError(
+            f"video id {video_id!r} is not safe ([A-Za-z0-9._-], not starting with '.')"
+        )
+    item = ImportedVideo(
+        id=vid,
+        path=video,
+        split=split,
+        source=source or str(src.resolve()),
+        keypoints=pose.keypoints_table(vid),
+    )
+    header = [
+        f"{kind} {src.name}: agents 1..{pose.n_agents} = {', '.join(pose.agent_names)}; "
+        f"keypoints {', '.join(pose.keypoint_names)}."
+    ]
+    return write_project(out_dir, [item], agents=pose.n_agents, stages=stages, header=header)
