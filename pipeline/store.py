@@ -25,6 +25,16 @@ MANIFEST_SCHEMA_VERSION = 1
 _HASH_CHUNK = 1 << 20
 
 
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+# mkstemp creates files readable by the owner only; artifacts get the usual umask-based mode.
+_FILE_MODE = 0o666 & ~_current_umask()
+
+
 class ArtifactError(ValueError):
     """An artifact is missing, unreadable or does not match its declared schema."""
 
@@ -43,6 +53,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        if tmp_path.exists():
+            os.chmod(tmp_path, _FILE_MODE)
         os.replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)

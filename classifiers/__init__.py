@@ -1,0 +1,1 @@
+"""Behaviour classifiers that turn per-frame features into per-frame behaviour probabilities."""

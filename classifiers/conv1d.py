@@ -1,0 +1,348 @@
+"""The CalMS21 1D-convolution behaviour classifier (the baseline of the CalMS21 and B-KinD papers).
+
+For every frame ``t`` the network sees the features of frames ``t + o`` for the offsets
+``o = -window, ..., -stride, 0, stride, ..., window`` (``window // stride`` steps each side;
+the reference uses +-100 frames at stride 2, i.e. 101 time steps) and predicts the behaviour
+of frame ``t``:
+
+    BatchNorm1d(F)
+    3 x [Conv1d(k=5, 128 / 64 / 32 channels, 'same' padding), BatchNorm1d, ReLU, MaxPool1d(2),
+         Dropout(0.5)]
+    Flatten, Linear -> C logits (softmax for multi-class, sigmoid for multi-label)
+
+trained with Adam (lr 1e-3), batch 128, 15 epochs, cross-entropy (binary cross-entropy per
+behaviour when multi-label).
+
+Data handling:
+
+* features are standardised per column with the mean and standard deviation of the *train*
+  frames only (a constant column gets std 1);
+* a non-finite feature (e.g. an agent missing from the frame) becomes 0 after
+  standardisation, i.e. the train mean: the network cannot take NaN, and the mean is the
+  value that carries no information about the frame;
+* a window reaching past either end of its video is filled with zeros (the mean after
+  standardisation), so windows never mix frames of two videos. The videos are stored once,
+  concatenated with ``window`` zero rows around each, and a batch of windows is gathered
+  from that array by index: memory grows with the number of frames, not ``frames x window``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from pipeline.progress import progress
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Conv1DParams:
+    """Hyper-parameters of the 1D-conv classifier (defaults: the CalMS21 baseline).
+
+    Attributes
+    ----------
+    window
+        Frames on each side of the classified frame.
+    stride
+        Step between the frames of a window.
+    channels
+        Output channels of the convolution blocks (one block per entry).
+    kernel_size
+        Temporal kernel size of every convolution.
+    dropout
+        Dropout probability after every block.
+    epochs, batch_size, lr
+        Adam training schedule.
+    multilabel
+        Independent sigmoid per behaviour instead of one softmax.
+    """
+
+    window: int = 100
+    stride: int = 2
+    channels: tuple[int, ...] = (128, 64, 32)
+    kernel_size: int = 5
+    dropout: float = 0.5
+    epochs: int = 15
+    batch_size: int = 128
+    lr: float = 1e-3
+    multilabel: bool = False
+
+    def __post_init__(self) -> None:
+        if self.window < 0 or self.stride < 1:
+            raise ValueError(
+                f"window must be >= 0 and stride >= 1 (got {self.window}, {self.stride})"
+            )
+        if not self.channels or min(self.channels) < 1:
+            raise ValueError(f"channels must be a non-empty list of positive ints: {self.channels}")
+        if self.kernel_size < 1 or self.kernel_size % 2 == 0:
+            raise ValueError(f"kernel_size must be odd and positive, got {self.kernel_size}")
+        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
+            raise ValueError("epochs, batch_size and lr must be positive")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.n_steps >> len(self.channels) < 1:
+            raise ValueError(
+                f"a window of {self.n_steps} steps is too short for {len(self.channels)} "
+                "max-pool halvings; widen the window or use fewer blocks"
+            )
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """Frame offsets of one window, symmetric around 0."""
+        half = self.window // self.stride
+        return self.stride * np.arange(-half, half + 1, dtype=np.int64)
+
+    @property
+    def n_steps(self) -> int:
+        """Time steps per window."""
+        return 2 * (self.window // self.stride) + 1
+
+
+class Conv1DNet(nn.Module):
+    """The network of the module docstring; input ``(batch, features, steps)``."""
+
+    def __init__(self, n_features: int, n_classes: int, params: Conv1DParams):
+        super().__init__()
+        layers: list[nn.Module] = [nn.BatchNorm1d(n_features)]
+        steps, ch_in = params.n_steps, n_features
+        for ch in params.channels:
+            layers += [
+                nn.Conv1d(ch_in, ch, params.kernel_size, padding=params.kernel_size // 2),
+                nn.BatchNorm1d(ch),
+                nn.ReLU(inplace=True),
+                nn.MaxPool1d(2),
+                nn.Dropout(params.dropout),
+            ]
+            steps, ch_in = steps // 2, ch
+        layers += [nn.Flatten(), nn.Linear(ch_in * steps, n_classes)]
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Logits ``(batch, classes)``."""
+        return self.net(x)
+
+
+@dataclass
+class FeatureNormaliser:
+    """Per-column standardisation fitted on train frames; non-finite values become 0."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, videos: Sequence[np.ndarray]) -> FeatureNormaliser:
+        """Mean and std of every column over all rows of ``videos`` (ignoring non-finite)."""
+        data = np.concatenate([np.asarray(v, dtype=np.float64) for v in videos])
+        data[~np.isfinite(data)] = np.nan
+        count = np.sum(~np.isnan(data), axis=0)
+        filled = np.nan_to_num(data)
+        mean = filled.sum(axis=0) / np.maximum(count, 1)
+        var = (np.where(np.isnan(data), 0.0, (data - mean) ** 2)).sum(axis=0) / np.maximum(count, 1)
+        std = np.sqrt(var)
+        std[(std < 1e-12) | (count == 0)] = 1.0
+        empty = int((count == 0).sum())
+        if empty:
+            logger.warning("%d feature columns have no finite train value; they are all 0", empty)
+        return cls(mean.astype(np.float32), std.astype(np.float32))
+
+    def transform(self, x: np.ndarray) -> np.ndarray:
+        """Standardised float32 copy of ``x`` with non-finite entries set to 0."""
+        out = (np.asarray(x, dtype=np.float32) - self.mean) / self.std
+        out[~np.isfinite(out)] = 0.0
+        return out
+
+
+class WindowedVideos:
+    """Normalised features of several videos in one zero-padded array, gathered by window.
+
+    Parameters
+    ----------
+    videos
+        ``(n_i, F)`` arrays, already normalised.
+    pad
+        Zero rows before each video and after the last one (>= the window half-width).
+    device
+        Where the array lives (windows are gathered there).
+    """
+
+    def __init__(self, videos: Sequence[np.ndarray], pad: int, device: str = "cpu"):
+        if not videos:
+            raise ValueError("no videos to classify")
+        n_features = videos[0].shape[1]
+        lengths = [len(v) for v in videos]
+        self.starts = np.cumsum([0, *[n + pad for n in lengths[:-1]]]) + pad
+        total = int(self.starts[-1] + lengths[-1] + pad)
+        data = np.zeros((total, n_features), dtype=np.float32)
+        for start, v in zip(self.starts, videos, strict=True):
+            data[start : start + len(v)] = v
+        self.data = torch.from_numpy(data).to(device)
+        self.lengths = lengths
+
+    def positions(self, video: int, frames: np.ndarray | None = None) -> np.ndarray:
+        """Row positions of ``frames`` (row indices within the video; default all)."""
+        idx = np.arange(self.lengths[video]) if frames is None else np.asarray(frames)
+        return self.starts[video] + idx
+
+    def gather(self, positions: np.ndarray, offsets: torch.Tensor) -> torch.Tensor:
+        """Windows around ``positions`` as ``(batch, features, steps)``."""
+        pos = torch.as_tensor(positions, device=self.data.device)
+        return self.data[pos[:, None] + offsets[None, :]].transpose(1, 2)
+
+
+@dataclass
+class Conv1DClassifier:
+    """A trained classifier: network, normaliser and parameters.
+
+    Use :func:`train_conv1d` to make one and :meth:`predict_proba` to apply it.
+    """
+
+    net: Conv1DNet
+    normaliser: FeatureNormaliser
+    params: Conv1DParams
+    n_classes: int
+    history: list[dict] = field(default_factory=list)
+
+    @torch.no_grad()
+    def predict_proba(
+        self, videos: Sequence[np.ndarray], device: str = "cpu", batch_size: int = 1024
+    ) -> list[np.ndarray]:
+        """Per-frame probabilities ``(n_i, C)`` float32 for each video's raw features."""
+        self.net.to(device).eval()
+        data = WindowedVideos(
+            [self.normaliser.transform(v) for v in videos], self.params.window, device
+        )
+        offsets = torch.as_tensor(self.params.offsets, device=device)
+        out = []
+        for i in range(len(videos)):
+            pos = data.positions(i)
+            probs = []
+            for s in range(0, len(pos), batch_size):
+                logits = self.net(data.gather(pos[s : s + batch_size], offsets))
+                act = torch.sigmoid(logits) if self.params.multilabel else logits.softmax(dim=1)
+                probs.append(act.float().cpu().numpy())
+            out.append(
+                np.concatenate(probs) if probs else np.zeros((0, self.n_classes), np.float32)
+            )
+        return out
+
+    def state(self) -> dict:
+        """Weights, normaliser and parameters as a ``torch.save``-able dict."""
+        return {
+            "state_dict": self.net.state_dict(),
+            "mean": self.normaliser.mean,
+            "std": self.normaliser.std,
+            "params": asdict(self.params),
+            "n_classes": self.n_classes,
+        }
+
+    @classmethod
+    def from_state(cls, state: dict) -> Conv1DClassifier:
+        """Rebuild a classifier from :meth:`state`."""
+        params = Conv1DParams(**{**state["params"], "channels": tuple(state["params"]["channels"])})
+        net = Conv1DNet(len(state["mean"]), state["n_classes"], params)
+        net.load_state_dict(state["state_dict"])
+        normaliser = FeatureNormaliser(np.asarray(state["mean"]), np.asarray(state["std"]))
+        return cls(net, normaliser, params, state["n_classes"])
+
+
+def train_conv1d(
+    features: Sequence[np.ndarray],
+    targets: Sequence[np.ndarray],
+    n_classes: int,
+    params: Conv1DParams | None = None,
+    *,
+    seed: int = 42,
+    device: str = "cpu",
+) -> Conv1DClassifier:
+    """Train the classifier on the frames of the given (train) videos.
+
+    Parameters
+    ----------
+    features
+        One ``(n_i, F)`` array of raw features per video (NaN allowed).
+    targets
+        Per video: ``(n_i,)`` class indices (-1: frame not used for training), or
+        ``(n_i, C)`` 0/1 matrices when ``params.multilabel``.
+    n_classes
+        Number of behaviours ``C``.
+    params
+        Hyper-parameters (default: the CalMS21 baseline).
+    seed
+        Seeds weight initialisation, dropout and batch order.
+    device
+        ``"cpu"`` or ``"cuda"``.
+
+    Returns
+    -------
+    Conv1DClassifier
+        With ``history``: one dict per epoch (seed, epoch, loss, seconds).
+    """
+    params = params or Conv1DParams()
+    if len(features) != len(targets) or not features:
+        raise ValueError("features and targets must be non-empty lists of the same length")
+    n_features = features[0].shape[1]
+    for i, (f, t) in enumerate(zip(features, targets, strict=True)):
+        if f.ndim != 2 or f.shape[1] != n_features:
+            raise ValueError(f"video {i}: features must be (n, {n_features}), got {f.shape}")
+        if len(t) != len(f):
+            raise ValueError(f"video {i}: {len(f)} feature rows but {len(t)} targets")
+        if params.multilabel and (t.ndim != 2 or t.shape[1] != n_classes):
+            raise ValueError(f"video {i}: multi-label targets must be (n, {n_classes})")
+        if not params.multilabel and (t.ndim != 1 or t.max(initial=-1) >= n_classes):
+            raise ValueError(f"video {i}: targets must be class indices below {n_classes}")
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    normaliser = FeatureNormaliser.fit(features)
+    data = WindowedVideos([normaliser.transform(f) for f in features], params.window, device)
+    if params.multilabel:
+        keep = [np.arange(len(t)) for t in targets]
+        target_all = torch.as_tensor(np.concatenate(targets), dtype=torch.float32)
+    else:
+        keep = [np.flatnonzero(t >= 0) for t in targets]
+        target_all = torch.as_tensor(
+            np.concatenate([t[k] for t, k in zip(targets, keep, strict=True)])
+        )
+    positions = np.concatenate([data.positions(i, k) for i, k in enumerate(keep)])
+    if len(positions) == 0:
+        raise ValueError("no labelled train frame")
+    target_all = target_all.to(device)
+    offsets = torch.as_tensor(params.offsets, device=device)
+
+    net = Conv1DNet(n_features, n_classes, params).to(device)
+    optimiser = torch.optim.Adam(net.parameters(), lr=params.lr)
+    loss_fn = nn.BCEWithLogitsLoss() if params.multilabel else nn.CrossEntropyLoss()
+    history = []
+    for epoch in progress(range(params.epochs), desc=f"classify seed {seed}", total=params.epochs):
+        net.train()
+        t0 = time.perf_counter()
+        order = rng.permutation(len(positions))
+        total, count = 0.0, 0
+        for s in range(0, len(order), params.batch_size):
+            batch = order[s : s + params.batch_size]
+            if len(batch) < 2:
+                continue  # BatchNorm cannot train on a single sample
+            logits = net(data.gather(positions[batch], offsets))
+            loss = loss_fn(logits, target_all[torch.as_tensor(batch, device=device)])
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            total += float(loss.detach()) * len(batch)
+            count += len(batch)
+        history.append(
+            {
+                "seed": seed,
+                "epoch": epoch,
+                "loss": total / max(count, 1),
+                "seconds": time.perf_counter() - t0,
+            }
+        )
+        logger.debug("seed %d epoch %d loss %.4f", seed, epoch, history[-1]["loss"])
+    return Conv1DClassifier(net.cpu(), normaliser, params, n_classes, history)

@@ -1,0 +1,1 @@
+"""Metrics, keypoint regression, identity scores, reports and the synthetic benchmark world."""

@@ -1,0 +1,212 @@
+"""The classify stage on a toy project, with a stand-in features stage."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+import yaml
+
+from classifiers.conv1d import Conv1DClassifier
+from evaluation.metrics import average_precision
+from pipeline.config import load_project
+from pipeline.runner import Runner
+from pipeline.stage import Artifact, Stage
+from pipeline.store import read_table
+from stages.classify import STAGE as CLASSIFY
+
+FEATURES_SCHEMA = pa.schema([("video_id", pa.string()), ("frame", pa.int32())])
+
+
+@dataclass(frozen=True)
+class ToyFeaturesConfig:
+    pass
+
+
+def toy_features(ctx) -> None:
+    """Stand-in for the features stage: copies ``toy/<video>.parquet`` beside the project."""
+    df = pd.read_parquet(ctx.project.path.parent / "toy" / f"{ctx.video.id}.parquet")
+    df["video_id"] = ctx.video.id
+    ctx.write_table("", df)
+
+
+TOY_FEATURES = Stage(
+    name="features",
+    upstream=(),
+    per_video=True,
+    config=ToyFeaturesConfig,
+    artifacts=(Artifact("", FEATURES_SCHEMA, extra_columns=pa.float32()),),
+    run="tests.stages.test_classify:toy_features",
+    code=("tests.stages.test_classify",),
+)
+
+SMALL = {
+    "seeds": [1, 2],
+    "window": 16,
+    "stride": 1,
+    "channels": [16, 16, 16],
+    "epochs": 4,
+    "batch_size": 64,
+    "dropout": 0.1,
+}
+
+
+def toy_sequence(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Features (n, 3) and behaviour names: 'up' / 'down' are fast / slow oscillations."""
+    x = (0.5 * rng.normal(size=(n, 3))).astype(np.float32)
+    y = np.array(["other"] * n, dtype=object)
+    t = int(rng.integers(5, 40))
+    while t < n - 30:
+        up, length = bool(rng.integers(0, 2)), int(rng.integers(15, 30))
+        period = 4 if up else 10
+        x[t : t + length, 0] += 1.5 * np.sin(2 * np.pi * np.arange(length) / period)
+        y[t : t + length] = "up" if up else "down"
+        t += length + int(rng.integers(20, 50))
+    return x, y
+
+
+def write_toy_project(
+    root: Path,
+    splits=("train", "train", "test"),
+    n=1200,
+    classify=None,
+    labelled=None,
+    extra_video_keys=None,
+    frame_size=None,
+) -> Path:
+    """Write toy features, labels, videos and a project YAML; returns the YAML path.
+
+    With ``frame_size`` (width, height) each video is a folder of grey PNG frames, else a
+    placeholder file (the classify stage never opens videos).
+    """
+    rng = np.random.default_rng(0)
+    entries = []
+    for i, split in enumerate(splits):
+        vid = f"v{i}"
+        x, y = toy_sequence(n, rng)
+        for sub in ("videos", "labels", "toy"):
+            (root / sub).mkdir(parents=True, exist_ok=True)
+        df = pd.DataFrame(x, columns=["speed_a", "speed_b", "dist_ab"])
+        df.insert(0, "frame", np.arange(n, dtype=np.int32))
+        df.to_parquet(root / "toy" / f"{vid}.parquet")
+        if frame_size is None:
+            video = f"videos/{vid}.txt"
+            (root / video).write_text("placeholder\n")
+        else:
+            video = f"videos/{vid}"
+            (root / video).mkdir()
+            frame = np.full((frame_size[1], frame_size[0], 3), 90, np.uint8)
+            for f in range(n):
+                cv2.imwrite(str(root / video / f"{f:05d}.png"), frame)
+        keep = y != "other"
+        labels = pd.DataFrame(
+            {
+                "video_id": vid,
+                "frame": np.flatnonzero(keep).astype(np.int32),
+                "behavior": y[keep].astype(str),
+            }
+        )
+        labels.to_parquet(root / "labels" / f"{vid}.parquet")
+        entry = {"id": vid, "path": video, "split": split}
+        if labelled is None or i in labelled:
+            entry["labels"] = f"labels/{vid}.parquet"
+        entry.update((extra_video_keys or {}).get(vid, {}))
+        entries.append(entry)
+    data = {
+        "workdir": "work",
+        "agents": 2,
+        "device": "cpu",
+        "videos": entries,
+        "stages": {"classify": classify or SMALL},
+    }
+    path = root / "project.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def run_stages(path: Path, stages) -> Runner:
+    runner = Runner(load_project(path, stages=stages), stages=stages)
+    runner.run()
+    return runner
+
+
+def test_classify_stage_writes_contract_tables(tmp_path):
+    torch.set_num_threads(1)
+    path = write_toy_project(tmp_path)
+    run_stages(path, [TOY_FEATURES, CLASSIFY])
+    out = tmp_path / "work" / "classify"
+    behaviours = ["down", "up", "other"]
+    tables = {}
+    for vid in ("v0", "v1", "v2"):
+        t = read_table(out / f"{vid}.parquet", CLASSIFY.artifact("").spec)
+        assert t.column_names == ["video_id", "frame", "seed", *behaviours]
+        assert t.schema.field("frame").type == pa.int32()
+        assert t.schema.field("up").type == pa.float32()
+        df = t.to_pandas()
+        assert len(df) == 1200 * 2 and sorted(df.seed.unique()) == [1, 2]
+        np.testing.assert_allclose(df[behaviours].sum(axis=1), 1.0, rtol=1e-5)
+        tables[vid] = df
+    hist = pq.read_table(out / "history.parquet").to_pandas()
+    assert len(hist) == 2 * 4 and set(hist.columns) == {"seed", "epoch", "loss", "seconds"}
+    assert (hist.groupby("seed").loss.last() < hist.groupby("seed").loss.first()).all()
+
+    # held-out video: the wiring (features -> windows -> labels -> columns) is right
+    labels = pd.read_parquet(tmp_path / "labels" / "v2.parquet")
+    truth = np.full(1200, 2)
+    truth[labels.frame] = [behaviours.index(b) for b in labels.behavior]
+    test = tables["v2"][tables["v2"].seed == 1].sort_values("frame")
+    ap = average_precision(truth, test[behaviours].to_numpy(), behaviours)
+    assert ap["up"] > 0.8 and ap["down"] > 0.8, ap
+
+    # the saved models reproduce the written probabilities
+    blob = torch.load(out / "models.pt", weights_only=False)
+    assert blob["behaviours"] == behaviours and blob["features"] == [
+        "speed_a",
+        "speed_b",
+        "dist_ab",
+    ]
+    clf = Conv1DClassifier.from_state(blob["models"][1])
+    x = pd.read_parquet(tmp_path / "toy" / "v2.parquet")[blob["features"]].to_numpy()
+    np.testing.assert_allclose(clf.predict_proba([x])[0], test[behaviours].to_numpy(), atol=1e-5)
+
+
+def test_feature_selection_by_prefix(tmp_path):
+    path = write_toy_project(
+        tmp_path, n=300, classify={**SMALL, "epochs": 1, "seeds": [3], "features": ["dist"]}
+    )
+    runner = run_stages(path, [TOY_FEATURES, CLASSIFY])
+    manifest = yaml.safe_load((tmp_path / "work" / "classify" / "manifest.json").read_text())
+    assert manifest["info"]["n_features"] == 1
+    blob = torch.load(tmp_path / "work" / "classify" / "models.pt", weights_only=False)
+    assert blob["features"] == ["dist_ab"]
+    assert runner.status(CLASSIFY, None).state == "fresh"
+
+
+def test_bad_projects_fail_clearly(tmp_path):
+    few = {**SMALL, "epochs": 1, "seeds": [1]}
+    path = write_toy_project(tmp_path / "a", n=200, classify=few, labelled={2})
+    with pytest.raises(ValueError, match="labels for at least one train video"):
+        run_stages(path, [TOY_FEATURES, CLASSIFY])
+
+    path = write_toy_project(tmp_path / "b", n=200, classify={**few, "features": ["nope"]})
+    with pytest.raises(ValueError, match=r"v0\.parquet: no feature column starts with"):
+        run_stages(path, [TOY_FEATURES, CLASSIFY])
+
+    path = write_toy_project(tmp_path / "c", n=200, classify=few)
+    bad = pd.DataFrame({"video_id": "v0", "frame": [3], "behavior": ["seed"]})
+    bad.to_parquet(tmp_path / "c" / "labels" / "v0.parquet")
+    with pytest.raises(ValueError, match="reserved"):
+        run_stages(path, [TOY_FEATURES, CLASSIFY])
+
+    path = write_toy_project(tmp_path / "d", n=200, classify=few)
+    other = pd.DataFrame({"video_id": "zz", "frame": [3], "behavior": ["up"]})
+    other.to_parquet(tmp_path / "d" / "labels" / "v1.parquet")
+    with pytest.raises(ValueError, match=r"v1\.parquet: no rows for video 'v1'"):
+        run_stages(path, [TOY_FEATURES, CLASSIFY])
