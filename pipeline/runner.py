@@ -248,7 +248,7 @@ class Runner:
 
     def active_upstream(self, stage: Stage) -> tuple[str, ...]:
         """Upstream stages that ``stage`` reads with the project's settings."""
-        return stage.upstream_for(stage_config(self.project, stage))
+        return stage.upstream_for(stage_config(self.project, stage), self.project)
 
     def prune(self, names: list[str]) -> list[str]:
         """Drop stages that no selected stage reads with the project's settings.

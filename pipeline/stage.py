@@ -88,17 +88,18 @@ class Stage:
     inputs: Callable[[Project, VideoSpec], list[Path]] = field(default=_no_inputs)
     description: str = ""
     distributed: bool = False  # may run on every rank of a torchrun job
-    needs: Callable[[Any], tuple[str, ...]] | None = None
+    needs: Callable[[Any, Project], tuple[str, ...]] | None = None
 
-    def upstream_for(self, config: Any) -> tuple[str, ...]:
+    def upstream_for(self, config: Any, project: Project) -> tuple[str, ...]:
         """The upstream stages this stage reads with ``config`` (a subset of ``upstream``).
 
-        ``needs`` lets a setting switch an upstream off, e.g. features computed from
-        ground-truth keypoints do not need discovered keypoints.
+        ``needs(config, project)`` lets a setting or the project switch an upstream off:
+        features computed from ground-truth keypoints do not need discovered keypoints, and
+        a project without behaviour labels has nothing to classify.
         """
         if self.needs is None:
             return self.upstream
-        active = tuple(self.needs(config))
+        active = tuple(self.needs(config, project))
         extra = set(active) - set(self.upstream)
         if extra:
             raise ValueError(
@@ -178,7 +179,7 @@ class StageContext:
         return self.out_dir / a.file_name(self._video_id(a, video_id))
 
     def _upstream(self, stage: str) -> Stage:
-        if stage not in self.stage.upstream_for(self.config):
+        if stage not in self.stage.upstream_for(self.config, self.project):
             raise ArtifactError(
                 f"stage {self.stage.name!r} reads {stage!r}, which it does not declare upstream"
             )

@@ -303,43 +303,44 @@ def sample_frames(path: str | Path, n: int, gray: bool = True) -> np.ndarray:
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise VideoError(f"{path}: cannot open video (unreadable, corrupt or unsupported)")
-    frames: list[np.ndarray] = []
+    got: dict[int, np.ndarray] = {}
     try:
-        # Time a few sequential grabs and the first seeks, then pick the cheaper way.
+        cap.grab()  # the first grab includes the decoder's start-up
         t0 = time.perf_counter()
-        probe_grabs = min(10, total)
+        probe_grabs = min(10, total - 1)
         for _ in range(probe_grabs):
             cap.grab()
         t_grab = (time.perf_counter() - t0) / max(1, probe_grabs)
-        seek_ok = True
+        # Seek cost depends on the distance to the previous key frame: time three mid-video
+        # seeks, and seek only when that is clearly cheaper than one sequential pass.
+        mid = idx[len(idx) // 2 : len(idx) // 2 + 3]
         t0 = time.perf_counter()
-        for i in idx[: min(3, len(idx))]:
-            if not cap.set(cv2.CAP_PROP_POS_FRAMES, i):
-                seek_ok = False
-                break
-            ok, img = cap.read()
-            if not ok or img is None:
-                seek_ok = False
-                break
-            frames.append(cv2.cvtColor(img, code))
-        t_seek = (time.perf_counter() - t0) / max(1, len(frames))
-        rest = idx[len(frames) :]
-        if seek_ok and rest and t_seek * len(rest) < t_grab * (total - rest[0]):
-            for i in rest:
-                if not cap.set(cv2.CAP_PROP_POS_FRAMES, i):
-                    seek_ok = False
-                    break
-                ok, img = cap.read()
-                if not ok or img is None:
-                    seek_ok = False
-                    break
-                frames.append(cv2.cvtColor(img, code))
-            rest = [] if seek_ok else rest
+        seek_ok = _seek_read(cap, mid, code, got)
+        t_seek = (time.perf_counter() - t0) / max(1, len(mid))
+        rest = [i for i in idx if i not in got]
+        if seek_ok and t_seek * len(rest) < 0.7 * t_grab * total:
+            seek_ok = _seek_read(cap, rest, code, got)
+        else:
+            seek_ok = False
     finally:
         cap.release()
-    if seek_ok and not rest:
-        return np.stack(frames)
+    if seek_ok:
+        return np.stack([got[i] for i in idx])
     return np.stack(_sequential_sample(path, idx, code))
+
+
+def _seek_read(cap, indices: list[int], code: int, out: dict[int, np.ndarray]) -> bool:
+    """Seek to and read each of ``indices`` into ``out``; ``False`` as soon as one fails."""
+    import cv2
+
+    for i in indices:
+        if not cap.set(cv2.CAP_PROP_POS_FRAMES, i):
+            return False
+        ok, img = cap.read()
+        if not ok or img is None:
+            return False
+        out[i] = cv2.cvtColor(img, code)
+    return True
 
 
 def _sequential_sample(path: Path, idx: list[int], code: int) -> list[np.ndarray]:

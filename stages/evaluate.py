@@ -73,6 +73,17 @@ def _inputs(project: Project, video: VideoSpec) -> list[Path]:
     return [p for p in (video.path, video.labels, video.keypoints_gt) if p is not None]
 
 
+def _needs(config: EvaluateConfig, project: Project) -> tuple[str, ...]:
+    # Without behaviour labels there is nothing to classify; without keypoint scoring
+    # (e.g. a run on ground-truth keypoints) discovery is not needed.
+    ups = ("segment",)
+    if config.keypoints:
+        ups += ("heatmaps", "discover")
+    if any(v.labels is not None for v in project.videos):
+        ups += ("classify",)
+    return ups
+
+
 STAGE = Stage(
     name="evaluate",
     upstream=("segment", "heatmaps", "discover", "classify"),
@@ -90,9 +101,7 @@ STAGE = Stage(
         "evaluation.report",
     ),
     inputs=_inputs,
-    needs=lambda c: ("segment", "heatmaps", "discover", "classify")
-    if c.keypoints
-    else ("segment", "classify"),
+    needs=_needs,
     description="MAP / F1 of the classifier, keypoint-regression %-MSE, HTML report",
 )
 
@@ -309,7 +318,11 @@ def run(ctx) -> None:
 
     cfg = ctx.config
     notes: list[str] = []
-    cls_rows, figures = _classification(ctx, notes)
+    if any(v.labels is not None for v in ctx.project.videos):
+        cls_rows, figures = _classification(ctx, notes)
+    else:
+        notes.append("no video has behaviour labels: classification is not run or scored")
+        cls_rows, figures = [], {}
     reg_rows = _regression(ctx, notes) if cfg.regression else []
     parts = [df for df in (metrics_frame(cls_rows), metrics_frame(reg_rows)) if len(df)]
     metrics = metrics_frame(pd.concat(parts, ignore_index=True) if parts else [])

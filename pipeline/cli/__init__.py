@@ -61,7 +61,7 @@ def setup_logging(verbose: int, quiet: bool) -> None:
     )
     if verbose < 1:
         # Library chatter (matplotlib font cache, PIL) is noise at the default level.
-        for noisy in ("matplotlib", "PIL", "h5py"):
+        for noisy in ("matplotlib", "PIL", "h5py", "numexpr"):
             logging.getLogger(noisy).setLevel(logging.WARNING)
     set_quiet(quiet)
 

@@ -152,19 +152,13 @@ class Pose:
             scores[self.frames] = self.scores
         return Pose(xy, list(self.keypoint_names), list(self.agent_names), None, scores)
 
-    def keypoints_table(self, video_id: str, visible: np.ndarray | None = None) -> pa.Table:
+    def keypoints_table(self, video_id: str) -> pa.Table:
         """The canonical keypoints_gt table of this pose (one row per frame x agent x keypoint).
 
-        Parameters
-        ----------
-        video_id
-            Value of the ``video_id`` column.
-        visible
-            ``(n_frames, n_agents, n_keypoints)`` bool; default: where both coordinates are finite.
-            A point is never visible where its coordinates are NaN.
+        ``visible`` is True where both coordinates are finite (the sources mark a missing or
+        invisible point with NaN coordinates).
         """
-        finite = np.isfinite(self.xy).all(axis=-1)
-        vis = finite if visible is None else (np.asarray(visible, dtype=bool) & finite)
+        vis = np.isfinite(self.xy).all(axis=-1)
         n_f, n_a, n_k = self.xy.shape[:3]
         frame = np.repeat(self.frames.astype(np.int32), n_a * n_k)
         agent = np.tile(np.repeat(np.arange(1, n_a + 1, dtype=np.int16), n_k), n_f)
@@ -200,9 +194,14 @@ def pose_from_table(table: Any, video_id: str | None = None) -> Pose:
     Returns
     -------
     Pose
-        Frames ``0..max(frame)`` (rows for absent frames are NaN), agents and keypoints in
-        sorted order; agent names ``agent<N>``, keypoint names ``kp<K>`` for integer keypoint ids
-        and the names themselves for string ones.
+        Frames ``0..max(frame)`` (rows for absent frames are NaN); integer agents and keypoints
+        in sorted order, named ``agent<N>`` and ``kp<K>``; string ones in order of appearance,
+        named as they are.
+
+    Raises
+    ------
+    FormatError
+        For a missing column, no rows, a negative frame or a repeated (frame, agent, keypoint).
     """
     df = table.to_pandas() if isinstance(table, pa.Table) else table
     missing = [c for c in ("frame", "agent", "keypoint", "x", "y") if c not in df.columns]
@@ -214,11 +213,17 @@ def pose_from_table(table: Any, video_id: str | None = None) -> Pose:
         raise FormatError(
             f"keypoint table has no rows{f' for video {video_id!r}' if video_id else ''}"
         )
-    agents = np.sort(df["agent"].unique())
-    keypoints = np.sort(df["keypoint"].unique())
+    if (df["frame"] < 0).any():
+        raise FormatError(f"keypoint table has negative frame {int(df['frame'].min())}")
+    dup = df.duplicated(["frame", "agent", "keypoint"])
+    if dup.any():
+        r = df[dup].iloc[0]
+        raise FormatError(
+            f"keypoint table repeats frame {r['frame']}, agent {r['agent']}, keypoint {r['keypoint']}"
+        )
+    agents, a_idx = _ordered_codes(df["agent"])
+    keypoints, k_idx = _ordered_codes(df["keypoint"])
     n_frames = int(df["frame"].max()) + 1
-    a_idx = np.searchsorted(agents, df["agent"].to_numpy())
-    k_idx = np.searchsorted(keypoints, df["keypoint"].to_numpy())
     f_idx = df["frame"].to_numpy().astype(np.int64)
     xy = np.full((n_frames, len(agents), len(keypoints), 2), np.nan)
     xy[f_idx, a_idx, k_idx, 0] = df["x"].to_numpy()
@@ -232,6 +237,17 @@ def pose_from_table(table: Any, video_id: str | None = None) -> Pose:
         f"agent{int(a)}" if np.issubdtype(type(a), np.integer) else str(a) for a in agents
     ]
     return Pose(xy, kp_names, agent_names, None, scores)
+
+
+def _ordered_codes(col) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct values (sorted if numeric, else in order of appearance) and each row's index."""
+    import pandas as pd
+
+    if pd.api.types.is_numeric_dtype(col.dtype):
+        values = np.sort(col.unique())
+        return values, np.searchsorted(values, col.to_numpy())
+    codes, values = pd.factorize(col, sort=False)
+    return np.asarray(values), codes
 
 
 def sanitize_video_id(name: str, taken: set[str] | None = None) -> str:

@@ -243,7 +243,7 @@ def test_stage_that_no_setting_needs_is_skipped(toy_project):
         (Artifact("", COUNT_SCHEMA),),
         run="tests.pipeline.toy_stages:double",
         code=("tests.pipeline.toy_stages",),
-        needs=lambda c: ("count", "double") if c.use_double else ("count",),
+        needs=lambda c, p: ("count", "double") if c.use_double else ("count",),
     )
     stages = [COUNT, TOY_STAGES[2], double_user]
     set_stage(toy_project, "user", use_double=False)

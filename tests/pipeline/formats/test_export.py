@@ -1,0 +1,253 @@
+"""Exports of a heatmaps-contract table: DeepLabCut, SLEAP analysis HDF5, overlay video, CLI."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import h5py
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pytest
+import yaml
+
+from pipeline.cli import main
+from pipeline.cli.export import export_video
+from pipeline.config import load_project
+from pipeline.formats import pose_from_table
+from pipeline.formats.dlc import write_dlc
+from pipeline.formats.overlay_video import PALETTE, write_overlay
+from pipeline.formats.sleap import write_analysis_h5
+from pipeline.runner import Runner
+from pipeline.stage import Artifact, Stage
+from tests.pipeline.formats.conftest import write_frame_folder
+
+HEATMAPS_SCHEMA = pa.schema(
+    [
+        ("video_id", pa.string()),
+        ("frame", pa.int32()),
+        ("agent", pa.int16()),
+        ("keypoint", pa.int16()),
+        ("x", pa.float32()),
+        ("y", pa.float32()),
+        ("confidence", pa.float32()),
+        ("var_x", pa.float32()),
+        ("var_y", pa.float32()),
+        ("cov_xy", pa.float32()),
+    ]
+)  # the heatmaps contract of DESIGN.md
+
+
+def heatmaps_table(video_id="v1", n_frames=5, n_agents=2, n_kp=3, size=(64, 48), seed=0):
+    """A heatmaps-contract table; agent 2 is absent (NaN rows) in frame 1."""
+    rng = np.random.default_rng(seed)
+    f, a, k = np.meshgrid(
+        np.arange(n_frames), np.arange(1, n_agents + 1), np.arange(n_kp), indexing="ij"
+    )
+    n = f.size
+    x = rng.uniform(4, size[0] - 4, n)
+    y = rng.uniform(4, size[1] - 4, n)
+    conf = rng.uniform(0.1, 1, n)
+    absent = (f.ravel() == 1) & (a.ravel() == 2)
+    x[absent] = y[absent] = conf[absent] = np.nan
+    df = pd.DataFrame(
+        {
+            "video_id": video_id,
+            "frame": f.ravel(),
+            "agent": a.ravel(),
+            "keypoint": k.ravel(),
+            "x": x,
+            "y": y,
+            "confidence": conf,
+            "var_x": 1.0,
+            "var_y": 1.0,
+            "cov_xy": 0.0,
+        }
+    )
+    return pa.Table.from_pandas(df, preserve_index=False).cast(HEATMAPS_SCHEMA)
+
+
+def _lookup(df, frame, agent, kp, col):
+    return df[(df.frame == frame) & (df.agent == agent) & (df.keypoint == kp)][col].iloc[0]
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".h5"])
+def test_dlc_export_equals_table(tmp_path, suffix):
+    if suffix == ".h5":
+        pytest.importorskip("tables")
+    table = heatmaps_table()
+    path = write_dlc(tmp_path / f"v1.dlc{suffix}", pose_from_table(table))
+    df = (
+        pd.read_csv(path, header=[0, 1, 2, 3], index_col=0)
+        if suffix == ".csv"
+        else pd.read_hdf(path)
+    )
+    src = table.to_pandas()
+    assert df.shape == (5, 2 * 3 * 3)
+    assert list(df.columns.names) == ["scorer", "individuals", "bodyparts", "coords"]
+    for (scorer, ind, bp, coord), values in df.items():
+        agent, kp = int(ind.removeprefix("agent")), int(bp.removeprefix("kp"))
+        col = {"x": "x", "y": "y", "likelihood": "confidence"}[coord]
+        expect = [_lookup(src, fr, agent, kp, col) for fr in range(5)]
+        np.testing.assert_allclose(values.to_numpy(), expect, rtol=1e-6)
+        assert scorer == "bkind-multi"
+
+
+def test_sleap_export_equals_table(tmp_path):
+    table = heatmaps_table()
+    path = write_analysis_h5(
+        tmp_path / "v1.analysis.h5", pose_from_table(table), video_path="v.mp4"
+    )
+    src = table.to_pandas()
+    with h5py.File(path) as f:
+        tracks, occ, scores = f["tracks"][:], f["track_occupancy"][:], f["point_scores"][:]
+        assert [t.decode() for t in f["track_names"][:]] == ["agent1", "agent2"]
+        assert [n.decode() for n in f["node_names"][:]] == ["kp0", "kp1", "kp2"]
+    assert tracks.shape == (2, 2, 3, 5) and occ.shape == (5, 2) and scores.shape == (2, 3, 5)
+    for row in src.itertuples():
+        t, k, fr = row.agent - 1, row.keypoint, row.frame
+        np.testing.assert_allclose(tracks[t, :, k, fr], [row.x, row.y], rtol=1e-6)
+        np.testing.assert_allclose(scores[t, k, fr], row.confidence, rtol=1e-6)
+    assert occ[1].tolist() == [1, 0] and occ.sum() == 9
+
+
+def test_sleap_export_reads_in_sleap_io(tmp_path):
+    sio = pytest.importorskip("sleap_io")
+    table = heatmaps_table()
+    path = write_analysis_h5(
+        tmp_path / "v1.analysis.h5", pose_from_table(table), video_path="v.mp4"
+    )
+    labels = sio.load_analysis_h5(str(path))
+    arr = labels.numpy(return_confidence=True)
+    src = table.to_pandas()
+    assert arr[2, 1, 0, 0] == pytest.approx(_lookup(src, 2, 2, 0, "x"), rel=1e-6)
+    assert arr[2, 1, 0, 2] == pytest.approx(_lookup(src, 2, 2, 0, "confidence"), rel=1e-6)
+    assert np.isnan(arr[1, 1]).all()
+
+
+def test_overlay_video_draws_each_agent_in_its_colour(tmp_path):
+    from pipeline.video import iter_frames, probe
+
+    frames = write_frame_folder(tmp_path / "frames", 5)
+    xy = np.full((5, 2, 1, 2), np.nan)
+    xy[:, 0, 0] = (16, 24)
+    xy[:, 1, 0] = (48, 24)
+    xy[3, 1] = np.nan  # agent 2 absent in frame 3: nothing drawn there
+    from pipeline.formats import Pose
+
+    out = write_overlay(
+        frames, Pose(xy, ["kp0"], ["agent1", "agent2"]), tmp_path / "o.mp4", radius=5
+    )
+    info = probe(out)
+    assert (info.n_frames, info.width, info.height) == (5, 64, 48)
+    for i, img in iter_frames(out):
+        a1, a2 = img[24, 16].astype(int), img[24, 48].astype(int)
+        assert np.abs(a1 - PALETTE[0]).max() < 40  # blue dot on agent 1 (codec tolerance)
+        if i == 3:
+            assert np.abs(a2 - 128).max() < 20  # plain grey background
+        else:
+            assert np.abs(a2 - PALETTE[1]).max() < 40
+    assert not list(tmp_path.glob(".o.mp4*")), "no temporary files left behind"
+
+
+# ---------------------------------------------------------------- through the runner
+
+
+@dataclass(frozen=True)
+class ToyHeatmapsConfig:
+    source: str = ""
+
+
+def run_toy_heatmaps(ctx):
+    """Stands in for the heatmaps stage: copies a prepared contract table into place."""
+    ctx.write_table("", pa.parquet.read_table(ctx.config.source))
+
+
+TOY = Stage(
+    name="heatmaps",
+    upstream=(),
+    per_video=True,
+    config=ToyHeatmapsConfig,
+    artifacts=(Artifact("", HEATMAPS_SCHEMA),),
+    run="tests.pipeline.formats.test_export:run_toy_heatmaps",
+    code=("tests.pipeline.formats.test_export",),
+)
+
+
+def test_export_video_through_runner(tmp_path):
+    import pyarrow.parquet as pq
+
+    frames = write_frame_folder(tmp_path / "frames", 5)
+    pq.write_table(heatmaps_table(), tmp_path / "hm.parquet")
+    doc = {
+        "workdir": "runs",
+        "agents": 2,
+        "videos": [{"id": "v1", "path": str(frames), "split": "test", "fps": 10}],
+        "stages": {"heatmaps": {"source": str(tmp_path / "hm.parquet")}},
+    }
+    (tmp_path / "project.yaml").write_text(yaml.safe_dump(doc))
+    project = load_project(tmp_path / "project.yaml", stages=[TOY])
+    from pipeline.runner import RunError
+
+    with pytest.raises(RunError, match="no keypoints yet"):
+        export_video(project, project.videos[0], "dlc-csv", tmp_path / "out", stages=[TOY])
+    Runner(project, [TOY]).run()
+    out = {
+        fmt: export_video(project, project.videos[0], fmt, tmp_path / "out", stages=[TOY])
+        for fmt in ("dlc-csv", "sleap-h5", "video")
+    }
+    assert sorted(p.name for p in out.values()) == [
+        "v1.analysis.h5",
+        "v1.dlc.csv",
+        "v1.overlay.mp4",
+    ]
+    df = pd.read_csv(out["dlc-csv"], header=[0, 1, 2, 3], index_col=0)
+    assert df.shape == (5, 18)
+
+
+def test_export_cli_without_keypoints_fails_cleanly(tmp_path):
+    frames = write_frame_folder(tmp_path / "frames", 2)
+    doc = {
+        "workdir": "runs",
+        "agents": 2,
+        "videos": [{"id": "v1", "path": str(frames), "split": "test"}],
+    }
+    (tmp_path / "project.yaml").write_text(yaml.safe_dump(doc))
+    assert (
+        main(
+            [
+                "export",
+                str(tmp_path / "project.yaml"),
+                "--format",
+                "dlc-csv",
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
+        == 1
+    )
+
+
+def test_pose_from_table_orders_and_rejects_bad_tables():
+    from pipeline.formats import FormatError
+
+    df = heatmaps_table().to_pandas()
+    pose = pose_from_table(df.sample(frac=1.0, random_state=0))  # row order does not matter
+    assert pose.agent_names == ["agent1", "agent2"] and pose.keypoint_names == ["kp0", "kp1", "kp2"]
+    assert pose.xy[3, 1, 2, 0] == pytest.approx(_lookup(df, 3, 2, 2, "x"))
+    named = pd.DataFrame(
+        {
+            "frame": [0, 0],
+            "agent": [1, 1],
+            "keypoint": ["nose", "ear"],
+            "x": [1.0, 2.0],
+            "y": [3.0, 4.0],
+        }
+    )
+    assert pose_from_table(named).keypoint_names == ["nose", "ear"]  # as they appear
+    with pytest.raises(FormatError, match="repeats frame 0, agent 1, keypoint nose"):
+        pose_from_table(pd.concat([named, named.iloc[:1]]))
+    with pytest.raises(FormatError, match="negative frame"):
+        pose_from_table(named.assign(frame=[-1, 0]))
+    with pytest.raises(FormatError, match="no rows for video 'zz'"):
+        pose_from_table(df, "zz")
