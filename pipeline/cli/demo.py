@@ -1,0 +1,151 @@
+"""Run the whole pipeline on an embedded synthetic dataset, on the CPU, and write the report.
+
+The demo makes a small synthetic video set of two identical mice with exact ground truth
+(``bkind synth``), then runs three projects on it that differ in one thing only:
+
+* ``bkind-multi``: keypoints discovered with per-agent masking (the method of this tool);
+* ``bkind``: the single-agent B-KinD baseline (``masking: none``);
+* ``ground-truth``: the classifier on the ground-truth keypoints (an upper bound).
+
+It prints the headline figures (MAP of the behaviour classifier, %-MSE of the keypoint
+regression, and the mask-centroid baseline) and writes ``report.html`` with the three side
+by side. Re-running it reuses every fresh stage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+#: The synthetic dataset of the demo: three videos (two train, one test) of two identical mice.
+DEMO_SYNTH = dict(
+    agents=2, frames=900, videos=3, width=192, height=192, appearance="same", body="mouse", seed=7
+)
+
+#: CPU-sized stage settings shared by the demo's projects (see the README for the full ones).
+DEMO_STAGES: dict[str, dict[str, Any]] = {
+    "segment": {"method": "background"},
+    "discover": {
+        "keypoints": 8,
+        "image_size": 128,
+        "frame_gap": 6,
+        "epochs": 6,
+        "steps_per_epoch": 100,
+        "batch_size": 8,
+        "curriculum_epoch": 2,
+        "overlay_samples": 4,
+    },
+    "features": {},
+    "classify": {"seeds": [42, 43, 44], "epochs": 8, "channels": [32, 32, 32]},
+    "evaluate": {},
+}
+
+#: The projects of the demo: name -> changes to DEMO_STAGES.
+VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
+    "bkind-multi": {"discover": {"masking": "per_agent"}},
+    "bkind": {"discover": {"masking": "none"}},
+    "ground-truth": {"features": {"source": "gt"}, "evaluate": {"keypoints": False}},
+}
+
+QUICK_SYNTH = dict(frames=300, width=128, height=128)
+QUICK_STAGES = {
+    "discover": {"epochs": 2, "steps_per_epoch": 20, "image_size": 64, "curriculum_epoch": 1},
+    "classify": {"seeds": [42], "epochs": 2, "channels": [16, 16, 16], "window": 30},
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--workdir", default="bkind-demo", help="folder for the data, runs and report (default ./bkind-demo)"
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="a much smaller run (about a minute) to check the installation"
+    )
+
+
+def _merge(base: dict[str, dict[str, Any]], *changes: dict[str, dict[str, Any]]) -> dict:
+    out = {k: dict(v) for k, v in base.items()}
+    for change in changes:
+        for stage, params in change.items():
+            out.setdefault(stage, {}).update(params)
+    return out
+
+
+def write_variant(data_yaml: Path, out: Path, name: str, stages: dict[str, dict[str, Any]]) -> Path:
+    """Write the project file of one demo variant, pointing at the synthetic data."""
+    import yaml
+
+    from pipeline.store import atomic_write_bytes
+
+    project = yaml.safe_load(data_yaml.read_text())
+    base = data_yaml.parent
+    for v in project["videos"]:
+        for key in ("path", "labels", "keypoints_gt", "masks_gt"):
+            if v.get(key):
+                v[key] = str((base / v[key]).resolve())
+    project["workdir"] = str((out / "runs" / name).resolve())
+    project["device"] = "cpu"
+    project["stages"] = stages
+    path = out / f"{name}.yaml"
+    atomic_write_bytes(path, yaml.safe_dump(project, sort_keys=False).encode())
+    return path
+
+
+def headline(metrics, metric: str) -> float | None:
+    """A project-level figure (no behaviour, no seed) from a metrics table."""
+    sel = metrics[(metrics["metric"] == metric) & metrics["seed"].isna() & metrics["behaviour"].isna()]
+    return float(sel["value"].iloc[0]) if len(sel) else None
+
+
+def run(args: argparse.Namespace) -> int:
+    from evaluation.report import ReportData, write_report
+    from evaluation.synth import SynthConfig, make_dataset
+    from pipeline.config import load_project
+    from pipeline.runner import Runner
+    from pipeline.store import read_table
+
+    t0 = time.perf_counter()
+    out = Path(args.workdir).resolve()
+    synth = dict(DEMO_SYNTH, **(QUICK_SYNTH if args.quick else {}))
+    stages = _merge(DEMO_STAGES, QUICK_STAGES if args.quick else {})
+    log.info("demo: writing the synthetic dataset to %s", out / "data")
+    data_yaml = make_dataset(out / "data", SynthConfig(**synth))
+    results = {}
+    for name, change in VARIANTS.items():
+        path = write_variant(data_yaml, out, name, _merge(stages, change))
+        log.info("demo: running the %s project (%s)", name, path.name)
+        project = load_project(path)
+        Runner(project).run()
+        results[name] = read_table(project.workdir / "evaluate" / "metrics.parquet").to_pandas()
+    seconds = time.perf_counter() - t0
+    report = out / "report.html"
+    write_report(
+        report,
+        ReportData(
+            title="bkind-multi demo: two identical synthetic mice",
+            metrics=results["bkind-multi"],
+            comparison=results,
+            notes=[
+                f"Synthetic data: {synth}; stage settings: {stages}",
+                f"Wall time of this run: {seconds:.0f} s (cached stages are not re-run).",
+                "Each project's own report (PR curves, ethograms, keypoint stills, loss "
+                "curves): runs/<project>/evaluate/report.html",
+            ],
+        ),
+    )
+    print(f"\nbkind demo finished in {seconds:.0f} s. Report: {report}\n")
+    print(f"{'project':<14} {'MAP (mean+-std)':>16} {'%-MSE keypoints':>16} {'%-MSE centroid':>15}")
+    for name, m in results.items():
+        mp, sd = headline(m, "MAP_mean"), headline(m, "MAP_std")
+        kp, cen = headline(m, "pct_mse/keypoints"), headline(m, "pct_mse/mask_centroid")
+        map_text = "-" if mp is None else f"{mp:.3f}+-{sd or 0:.3f}"
+        print(
+            f"{name:<14} {map_text:>16} {'-' if kp is None else f'{kp:.3f}':>16} "
+            f"{'-' if cen is None else f'{cen:.3f}':>15}"
+        )
+    return 0

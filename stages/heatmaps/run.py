@@ -1,0 +1,169 @@
+"""The ``heatmaps`` stage function: stream a video through the trained model, in batches.
+
+Frames (:func:`pipeline.video.iter_frames`) and label maps (:func:`pipeline.masks.iter_masks`)
+are read one at a time and grouped into batches of ``batch_size``; each batch's rows are
+written as one Parquet row group. Nothing grows with the video's length, so memory stays
+bounded (see ``benchmarks/heatmaps_throughput.py``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterator
+from itertools import islice
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.masks import iter_masks
+from pipeline.progress import progress
+from pipeline.stage import StageContext
+from pipeline.store import ArtifactError
+from pipeline.video import iter_frames, probe
+from stages.heatmaps import FLAG_ABSENT, FLAG_MASK_TOO_SMALL
+
+log = logging.getLogger(__name__)
+
+VALUE_COLUMNS = ("x", "y", "confidence", "var_x", "var_y", "cov_xy")
+
+
+def paired_batches(
+    video_path: Path, masks_path: Path, batch_size: int
+) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Yield ``(frame_indices, frames (B, H, W, 3) uint8, label_maps (B, H, W))`` batches.
+
+    Frames and masks are paired by position and checked by index and size; a video with more
+    or fewer frames than its masks table is an error naming both files.
+    """
+    frames = iter_frames(video_path)
+    masks = iter_masks(masks_path)
+    done = 0
+    while True:
+        chunk_f = list(islice(frames, batch_size))
+        chunk_m = list(islice(masks, batch_size))
+        if len(chunk_f) < len(chunk_m):
+            raise ArtifactError(
+                f"{masks_path}: has more rows than the video {video_path} has frames "
+                f"({done + len(chunk_f)}); the masks were made from another video"
+            )
+        if len(chunk_m) < len(chunk_f):
+            raise ArtifactError(
+                f"{masks_path}: ends after {done + len(chunk_m)} frames, but the video "
+                f"{video_path} has more; the masks were made from another video"
+            )
+        if not chunk_f:
+            return
+        done += len(chunk_f)
+        for (fi, img), (mi, lab) in zip(chunk_f, chunk_m, strict=True):
+            if fi != mi:
+                raise ArtifactError(
+                    f"{masks_path}: row for frame {mi} where frame {fi} was expected"
+                )
+            if lab.shape != img.shape[:2]:
+                raise ArtifactError(
+                    f"{masks_path}: frame {mi}: label map is {lab.shape[1]}x{lab.shape[0]}, "
+                    f"the video frame {img.shape[1]}x{img.shape[0]}"
+                )
+        yield (
+            np.array([f for f, _ in chunk_f], dtype=np.int32),
+            np.stack([img for _, img in chunk_f]),
+            np.stack([lab for _, lab in chunk_m]),
+        )
+
+
+def rows_table(
+    video_id: str,
+    frames: np.ndarray,
+    pred: dict[str, np.ndarray],
+    in_mask: np.ndarray | None = None,
+) -> pa.Table:
+    """The contract rows (frame, agent, keypoint order) for one batch of predictions.
+
+    ``pred`` is :func:`stages.discover.inference.predict`'s output: (B, N, K) arrays
+    ``x y confidence var_x var_y cov_xy``, a (B, N) bool ``present`` and the (N,) agent ids
+    ``agents`` (slots 1..N, or 0 for the whole-frame keypoints of ``masking: none``). Values
+    of absent agents become NaN and get :data:`FLAG_ABSENT`; ``in_mask`` (B, N) bool says which
+    agents have pixels in the original label map, so an absent agent that does gets
+    :data:`FLAG_MASK_TOO_SMALL` as well.
+    """
+    b, n, k = np.shape(pred["x"])
+    agents = np.asarray(pred["agents"], dtype=np.int16).reshape(n)
+    present = np.asarray(pred["present"], dtype=bool).reshape(b, n)
+    absent = np.broadcast_to(~present[:, :, None], (b, n, k))
+    cols: dict[str, pa.Array] = {
+        "video_id": pa.array([video_id] * (b * n * k), pa.string()),
+        "frame": pa.array(np.repeat(frames.astype(np.int32), n * k)),
+        "agent": pa.array(np.tile(np.repeat(agents, k), b)),
+        "keypoint": pa.array(np.tile(np.arange(k, dtype=np.int16), b * n)),
+    }
+    for name in VALUE_COLUMNS:
+        values = np.asarray(pred[name], dtype=np.float32).reshape(b, n, k)
+        cols[name] = pa.array(np.where(absent, np.float32(np.nan), values).ravel())
+    flags = np.where(~present, FLAG_ABSENT, 0)
+    if in_mask is not None:
+        flags |= np.where(~present & in_mask, FLAG_MASK_TOO_SMALL, 0)
+    cols["flags"] = pa.array(np.repeat(flags.astype(np.int32).ravel(), k))
+    return pa.table(cols)
+
+
+def run(ctx: StageContext) -> None:
+    """Predict keypoints for every frame of ``ctx.video`` and write the heatmaps table."""
+    import torch
+
+    from stages.discover.inference import load_model, predict
+
+    video = ctx.video
+    n_agents = ctx.project.agents
+    model, model_config = load_model(ctx.upstream_path("discover", "model"), ctx.device)
+    model.eval()
+    info = probe(video.path, video.fps)
+    batches = paired_batches(
+        video.path, ctx.upstream_path("segment", "masks"), ctx.config.batch_size
+    )
+    n_batches = -(-info.n_frames // ctx.config.batch_size) if info.n_frames > 0 else None
+    t0 = time.perf_counter()
+    n_frames = 0
+    absent = 0
+    too_small = 0
+    with ctx.table_writer("") as writer, torch.inference_mode():
+        for frames, images, labels in progress(
+            batches, desc=f"heatmaps {video.id}", total=n_batches
+        ):
+            pred = predict(model, model_config, images, labels, n_agents)
+            in_mask = None
+            if np.all(np.asarray(pred["agents"]) > 0):
+                in_mask = np.stack([(labels == a).any(axis=(1, 2)) for a in pred["agents"]], 1)
+                too_small += int((in_mask & ~np.asarray(pred["present"], dtype=bool)).sum())
+            writer.write(rows_table(video.id, frames, pred, in_mask))
+            n_frames += len(frames)
+            absent += int((~np.asarray(pred["present"], dtype=bool)).sum())
+    seconds = time.perf_counter() - t0
+    ctx.info.update(
+        {
+            "frames": n_frames,
+            "device": ctx.device,
+            "seconds": round(seconds, 3),
+            "frames_per_second": round(n_frames / seconds, 2) if seconds > 0 else None,
+            "absent_agent_frames": absent,
+            "mask_too_small_agent_frames": too_small,
+        }
+    )
+    if too_small:
+        log.warning(
+            "%s: %d agent-frames have a mask too small to survive the resize to %s px; "
+            "they are flagged absent (raise stages.discover.image_size to keep them)",
+            video.id,
+            too_small,
+            model_config.get("image_size"),
+        )
+    log.info(
+        "%s: %d frames in %.1f s (%.1f frames/s on %s); %d agent-frames without a mask",
+        video.id,
+        n_frames,
+        seconds,
+        n_frames / max(seconds, 1e-9),
+        ctx.device,
+        absent,
+    )
