@@ -1,0 +1,189 @@
+"""Exact image geometry of the discovery stage: letterbox resizing and agent-centred crops.
+
+Every resize, pad, crop and rotation is an affine map between pixel coordinates, kept as a
+:class:`Affine`, so keypoints (and their covariances) predicted in the network's input can be
+mapped back to the original frame exactly.
+
+Convention: a pixel's *centre* has integer coordinates, ``x`` is the column and ``y`` the row
+(y points down), as in OpenCV's ``warpAffine``. Resizing a ``w``-pixel axis to ``nw`` pixels maps
+``x -> (x + 0.5) * nw / w - 0.5``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Affine:
+    """An affine map ``p -> A p + b`` between pixel coordinates.
+
+    Attributes
+    ----------
+    matrix
+        (2, 3) float64 array ``[A | b]``.
+    """
+
+    matrix: np.ndarray
+
+    @staticmethod
+    def identity() -> Affine:
+        return Affine(np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
+
+    @property
+    def linear(self) -> np.ndarray:
+        """The (2, 2) linear part ``A``."""
+        return self.matrix[:, :2]
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """Map points of shape (..., 2) (x, y)."""
+        p = np.asarray(points, dtype=np.float64)
+        return p @ self.linear.T + self.matrix[:, 2]
+
+    def apply_cov(self, cov: np.ndarray) -> np.ndarray:
+        """Map covariance matrices of shape (..., 2, 2): ``A C A^T``."""
+        a = self.linear
+        return a @ np.asarray(cov, dtype=np.float64) @ a.T
+
+    def inverse(self) -> Affine:
+        """The inverse map."""
+        a_inv = np.linalg.inv(self.linear)
+        return Affine(np.concatenate([a_inv, -(a_inv @ self.matrix[:, 2])[:, None]], axis=1))
+
+    def then(self, other: Affine) -> Affine:
+        """The map ``other(self(p))``: first this one, then ``other``."""
+        a = other.linear @ self.linear
+        b = other.linear @ self.matrix[:, 2] + other.matrix[:, 2]
+        return Affine(np.concatenate([a, b[:, None]], axis=1))
+
+    def scale(self) -> float:
+        """Geometric-mean scale factor (sqrt of |det A|)."""
+        return float(np.sqrt(abs(np.linalg.det(self.linear))))
+
+
+def resize_affine(w: int, h: int, nw: int, nh: int) -> Affine:
+    """The map from pixels of a (h, w) image to those of its (nh, nw) resize."""
+    sx, sy = nw / w, nh / h
+    return Affine(np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5]]))
+
+
+def letterbox_affine(w: int, h: int, size: int, keep_aspect: bool = True) -> Affine:
+    """The map from a (h, w) frame to a ``size`` x ``size`` input.
+
+    With ``keep_aspect`` the frame is scaled to fit and centred, the rest padded; otherwise it
+    is stretched to the square.
+    """
+    if not keep_aspect:
+        return resize_affine(w, h, size, size)
+    nw, nh = _fit(w, h, size)
+    pad_x, pad_y = (size - nw) // 2, (size - nh) // 2
+    m = resize_affine(w, h, nw, nh).matrix.copy()
+    m[0, 2] += pad_x
+    m[1, 2] += pad_y
+    return Affine(m)
+
+
+def _fit(w: int, h: int, size: int) -> tuple[int, int]:
+    s = size / max(w, h)
+    return max(1, round(w * s)), max(1, round(h * s))
+
+
+def crop_affine(cx: float, cy: float, theta: float, crop_size: float, out_size: int) -> Affine:
+    """The map from frame pixels to an ``out_size`` square crop.
+
+    The crop covers ``crop_size`` frame pixels centred on ``(cx, cy)`` and is rotated by
+    ``-theta``, so that the direction at angle ``theta`` (radians, from +x towards +y) becomes +x.
+    """
+    s = out_size / crop_size
+    c, si = np.cos(theta), np.sin(theta)
+    rot = np.array([[c, si], [-si, c]])  # rotation by -theta
+    a = s * rot
+    centre = (out_size - 1) / 2.0
+    b = np.array([centre, centre]) - a @ np.array([cx, cy])
+    return Affine(np.concatenate([a, b[:, None]], axis=1))
+
+
+def warp_image(img: np.ndarray, affine: Affine, size: int) -> np.ndarray:
+    """Resample an image (H, W[, C]) uint8 into a ``size`` square through ``affine``.
+
+    When the map shrinks the image by more than 1.5x, the frame is first reduced with area
+    averaging (and the map adjusted exactly), so small inputs do not alias.
+    """
+    h, w = img.shape[:2]
+    s = affine.scale()
+    if s < 1 / 1.5:
+        nw, nh = max(1, round(w * s)), max(1, round(h * s))
+        small = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
+        affine = resize_affine(w, h, nw, nh).inverse().then(affine)
+        img = small
+    return cv2.warpAffine(
+        img, affine.matrix, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+    )
+
+
+def warp_labels(labels: np.ndarray, affine: Affine, size: int) -> np.ndarray:
+    """Resample a label map (H, W) with nearest-neighbour through ``affine`` (0 outside)."""
+    return cv2.warpAffine(
+        labels, affine.matrix, (size, size), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT
+    )
+
+
+def letterbox_image(
+    img: np.ndarray, size: int, keep_aspect: bool = True
+) -> tuple[np.ndarray, Affine]:
+    """Letterbox an image (area-averaged when shrinking); returns it and its affine map."""
+    h, w = img.shape[:2]
+    affine = letterbox_affine(w, h, size, keep_aspect)
+    nw, nh = (size, size) if not keep_aspect else _fit(w, h, size)
+    interp = cv2.INTER_AREA if nw < w else cv2.INTER_LINEAR
+    small = cv2.resize(img, (nw, nh), interpolation=interp)
+    out = np.zeros((size, size) + img.shape[2:], dtype=img.dtype)
+    pad_x, pad_y = (size - nw) // 2, (size - nh) // 2
+    out[pad_y : pad_y + nh, pad_x : pad_x + nw] = small
+    return out, affine
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Centroid, long-axis angle and extent of one agent's mask (frame pixels)."""
+
+    cx: float
+    cy: float
+    theta: (
+        float  # radians, direction of the mask's major axis (from +x towards +y), in (-pi/2, pi/2]
+    )
+    radius: float  # distance from the centroid to the farthest mask pixel, plus half a pixel
+
+
+def mask_pose(mask: np.ndarray) -> Pose | None:
+    """The :class:`Pose` of a boolean/0-1 mask, or ``None`` when it is empty."""
+    pts = cv2.findNonZero(mask.astype(np.uint8))
+    if pts is None:
+        return None
+    xy = pts.reshape(-1, 2).astype(np.float64)
+    cx, cy = xy.mean(axis=0)
+    d = xy - (cx, cy)
+    mu20, mu02, mu11 = (d[:, 0] ** 2).mean(), (d[:, 1] ** 2).mean(), (d[:, 0] * d[:, 1]).mean()
+    theta = 0.5 * np.arctan2(2 * mu11, mu20 - mu02)
+    radius = float(np.sqrt((d**2).sum(axis=1).max())) + 0.5
+    return Pose(float(cx), float(cy), float(theta), radius)
+
+
+def agent_crop(
+    frame: np.ndarray,
+    labels: np.ndarray,
+    agent: int,
+    pose: Pose,
+    crop_size: float,
+    out_size: int,
+    align: str,
+) -> tuple[np.ndarray, np.ndarray, Affine]:
+    """Crop one agent: image, its own 0/1 mask (other agents excluded) and the frame->crop map."""
+    theta = pose.theta if align == "major_axis" else 0.0
+    affine = crop_affine(pose.cx, pose.cy, theta, crop_size, out_size)
+    img = warp_image(frame, affine, out_size)
+    own = warp_labels((labels == agent).astype(np.uint8), affine, out_size)
+    return img, own, affine

@@ -1,0 +1,416 @@
+"""The trainer: Adam on frame pairs, checkpoints, exact resume, history and per-epoch pictures.
+
+Reproducibility: the model is initialised from ``seed``; the pair order of an epoch, each
+sample's augmentation and each step's rotation depend only on (seed, epoch, position / step);
+dropout draws from torch's global generator, whose state is checkpointed. A run resumed from a
+checkpoint therefore takes the same steps as an uninterrupted one (bitwise on CPU).
+
+Checkpoints (``<out_dir>/checkpoints/last.pt``) hold only tensors and plain containers and load
+with ``torch.load(..., weights_only=True)``. One is resumed only when its key (the config less
+:data:`stages.discover.NON_MATH_FIELDS`, and less ``epochs`` under a constant learning rate, plus
+the data fingerprint) matches.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+import torch.nn.functional as F
+
+from pipeline.progress import progress
+from pipeline.store import atomic_path, canonical_json, hash_text
+from stages.discover import NON_MATH_FIELDS, DiscoverConfig
+from stages.discover.data import EpochSampler, PairDataset, TrainingData, agent_masks, epoch_order
+from stages.discover.losses import (
+    VGGPerceptual,
+    cs_target,
+    dilate,
+    equivariance_loss,
+    reconstruction_loss,
+    resolve_recon_loss,
+    rotate_images,
+    separation_loss,
+)
+from stages.discover.model import BKinD
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = "bkind-discover-checkpoint/1"
+MODEL_FORMAT = "bkind-discover-model/1"
+HISTORY_COLUMNS = (
+    "step",
+    "epoch",
+    "loss",
+    "reconstruction",
+    "separation",
+    "equivariance",
+    "lr",
+    "seconds",
+)
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns."""
+
+    model: BKinD
+    model_config: dict[str, Any]
+    history: pd.DataFrame
+    info: dict[str, Any]
+    overlays: list[Path]
+
+
+def model_config(cfg: DiscoverConfig, data: TrainingData, recon: str) -> dict[str, Any]:
+    """The resolved config stored with a model: the stage config plus what training decided."""
+    d = json_config(cfg)
+    d.update(
+        n_copies=data.n_agents if (data.mode == "frame" and cfg.masking == "per_agent") else 1,
+        n_agents=data.n_agents,
+        crop_size=data.crop_size,
+        recon_loss_used=recon,
+    )
+    return d
+
+
+def json_config(cfg: DiscoverConfig) -> dict[str, Any]:
+    """The config as plain JSON types (tuples become lists)."""
+    d = dataclasses.asdict(cfg)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+def resume_key(cfg: DiscoverConfig, fingerprint: str) -> str:
+    """Hash of everything that determines the training trajectory."""
+    d = json_config(cfg)
+    for k in NON_MATH_FIELDS:
+        d.pop(k, None)
+    if cfg.schedule == "constant":
+        d.pop("epochs")  # more epochs under a constant rate simply continue the same run
+    return hash_text(canonical_json([d, fingerprint]))
+
+
+def amp_dtype(precision: str, device: str) -> torch.dtype | None:
+    """Autocast dtype for ``precision`` on ``device`` (``None``: full fp32)."""
+    if device != "cuda" or precision == "fp32":
+        return None
+    if precision == "auto":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return {"bf16": torch.bfloat16, "fp16": torch.float16}[precision]
+
+
+def learning_rate(cfg: DiscoverConfig, step: int, total: int) -> float:
+    """Learning rate of (0-based) ``step``."""
+    lr = cfg.lr
+    if cfg.warmup_steps and step < cfg.warmup_steps:
+        return lr * (step + 1) / cfg.warmup_steps
+    if cfg.schedule == "cosine":
+        t = (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps)
+        return lr * 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
+    return lr
+
+
+@dataclass
+class Batch:
+    """A training batch on the device: images in [0, 1], masks, target and its region."""
+
+    img_t: torch.Tensor
+    img_u: torch.Tensor
+    masks_t: torch.Tensor | None
+    masks_u: torch.Tensor | None
+    target: torch.Tensor
+    region: torch.Tensor | None
+
+
+def prepare_batch(
+    raw: dict[str, torch.Tensor], cfg: DiscoverConfig, data: TrainingData, device: str
+) -> Batch:
+    """Move a collated batch to the device and compute masks, target and target region."""
+    nb = device == "cuda"
+    img_t = raw["img_t"].to(device, non_blocking=nb).float() / 255.0
+    img_u = raw["img_u"].to(device, non_blocking=nb).float() / 255.0
+    lab_t = raw["lab_t"].to(device, non_blocking=nb)
+    lab_u = raw["lab_u"].to(device, non_blocking=nb)
+    n = data.n_agents
+    all_t, all_u = agent_masks(lab_t, n, data.mode), agent_masks(lab_u, n, data.mode)
+    per_agent = cfg.masking == "per_agent"
+    stride = int(round(1 / cfg.target_scale))
+    small_t = F.avg_pool2d(img_t, stride) if stride > 1 else img_t
+    small_u = F.avg_pool2d(img_u, stride) if stride > 1 else img_u
+    with torch.no_grad():
+        target = cs_target(small_t, small_u)
+    use_region = cfg.target_region == "agents" or (
+        cfg.target_region == "auto" and (per_agent or data.mode == "crop")
+    )
+    region = None
+    if use_region:
+        union = (all_t.any(1, keepdim=True) | all_u.any(1, keepdim=True)).float()
+        union = dilate(union, cfg.region_dilate)
+        region = F.max_pool2d(union, stride) if stride > 1 else union
+    if cfg.channels_last and device == "cuda":
+        img_t = img_t.contiguous(memory_format=torch.channels_last)
+        img_u = img_u.contiguous(memory_format=torch.channels_last)
+    return Batch(
+        img_t, img_u, all_t if per_agent else None, all_u if per_agent else None, target, region
+    )
+
+
+def compute_losses(
+    model: BKinD,
+    batch: Batch,
+    cfg: DiscoverConfig,
+    epoch: int,
+    step: int,
+    vgg: VGGPerceptual | None,
+) -> dict[str, torch.Tensor]:
+    """All loss terms of one step (``loss`` is their weighted sum)."""
+    recon, kp_t, kp_u = model(batch.img_t, batch.img_u, batch.masks_t, batch.masks_u)
+    rec = reconstruction_loss(
+        recon, batch.target, batch.region, vgg, cfg.grad_weight, cfg.change_weight
+    )
+    zero = rec.new_zeros(())
+    sep, eq = zero, zero
+    if epoch >= cfg.curriculum_epoch:
+        if cfg.separation_weight:
+            sigma = cfg.separation_sigma
+            sep = 0.5 * (
+                separation_loss(kp_t.mu, kp_t.present, sigma)
+                + separation_loss(kp_u.mu, kp_u.present, sigma)
+            )
+        if cfg.equivariance_weight:
+            ks = np.random.default_rng([cfg.seed, step, 0x0707]).choice(
+                [1, 2, 3], size=cfg.equivariance_rotations, replace=False
+            )
+            terms = []
+            for k in ks.tolist():
+                masks = None if batch.masks_t is None else rotate_images(batch.masks_t, k)
+                _, kp_r = model.keypoints(rotate_images(batch.img_t, k), masks)
+                terms.append(equivariance_loss(kp_r.mu, kp_t.mu, k, kp_r.present, kp_t.present))
+            eq = torch.stack(terms).mean()
+    loss = rec + cfg.separation_weight * sep + cfg.equivariance_weight * eq
+    return {"loss": loss, "reconstruction": rec, "separation": sep, "equivariance": eq}
+
+
+def build_model(mcfg: dict[str, Any], device: str) -> BKinD:
+    """A model for a resolved model config, on ``device`` (channels_last on CUDA when asked)."""
+    model = BKinD(mcfg).to(device)
+    if device == "cuda" and mcfg.get("channels_last", True):
+        model = model.to(memory_format=torch.channels_last)
+    return model
+
+
+def _rng_state(device: str) -> dict[str, Any]:
+    state: dict[str, Any] = {"torch": torch.get_rng_state()}
+    if device == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict[str, Any], device: str) -> None:
+    torch.set_rng_state(state["torch"])
+    if device == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _history_tensors(rows: list[dict[str, float]]) -> dict[str, torch.Tensor]:
+    return {c: torch.tensor([r[c] for r in rows], dtype=torch.float64) for c in HISTORY_COLUMNS}
+
+
+def _history_rows(t: dict[str, torch.Tensor]) -> list[dict[str, float]]:
+    n = len(t["step"])
+    return [{c: t[c][i].item() for c in HISTORY_COLUMNS} for i in range(n)]
+
+
+def save_checkpoint(path: Path, obj: dict[str, Any]) -> None:
+    """``torch.save`` atomically."""
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """Load a checkpoint with ``weights_only=True`` (a checkpoint cannot run code)."""
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def train(
+    data: TrainingData,
+    cfg: DiscoverConfig,
+    out_dir: Path,
+    device: str = "cpu",
+    on_step: Callable[[int, dict[str, float]], None] | None = None,
+    plots: bool = True,
+) -> TrainResult:
+    """Train (or resume training) a discovery model.
+
+    Parameters
+    ----------
+    data
+        The preprocessed pairs (:func:`stages.discover.data.build_training_data`).
+    cfg
+        The stage config.
+    out_dir
+        Where checkpoints (``checkpoints/last.pt``) and pictures go.
+    device
+        ``cpu`` or ``cuda``.
+    on_step
+        Called after every optimiser step with (step, losses); an exception raised there stops
+        training (the last checkpoint stays, and the next call resumes from it).
+    plots
+        Write ``loss.png`` and ``overlays/epoch_NNN.png`` after every epoch.
+    """
+    from stages.discover import plots as plotting
+
+    recon_kind, vgg_path = resolve_recon_loss(cfg.recon_loss, cfg.vgg_weights)
+    mcfg = model_config(cfg, data, recon_kind)
+    n_pairs = len(data.pairs)
+    spe = cfg.steps_per_epoch or max(1, n_pairs // cfg.batch_size)
+    total = cfg.epochs * spe
+    key = resume_key(cfg, data.fingerprint)
+    ckpt_path = out_dir / "checkpoints" / "last.pt"
+
+    torch.manual_seed(cfg.seed)
+    model = build_model(mcfg, device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    dtype = amp_dtype(cfg.precision, device)
+    scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)
+    vgg = VGGPerceptual(vgg_path).to(device) if vgg_path is not None else None
+
+    step, elapsed, rows = 0, 0.0, []
+    if ckpt_path.is_file():
+        ck = load_checkpoint(ckpt_path)
+        if ck.get("format") == CHECKPOINT_FORMAT and ck.get("key") == key:
+            model.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optimizer"])
+            if ck.get("scaler"):
+                scaler.load_state_dict(ck["scaler"])
+            _set_rng_state(ck["rng"], device)
+            step, elapsed = int(ck["step"]), float(ck["elapsed"])
+            rows = _history_rows(ck["history"])
+            log.info("resuming from %s at step %d of %d", ckpt_path, step, total)
+        else:
+            log.info("ignoring checkpoint %s: written for other settings or data", ckpt_path)
+
+    def checkpoint() -> None:
+        save_checkpoint(
+            ckpt_path,
+            {
+                "format": CHECKPOINT_FORMAT,
+                "key": key,
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "scaler": scaler.state_dict() if scaler.is_enabled() else {},
+                "rng": _rng_state(device),
+                "step": step,
+                "elapsed": elapsed,
+                "history": _history_tensors(rows),
+                "config": mcfg,
+            },
+        )
+
+    if step == 0 and plots:  # a fresh run: pictures of an earlier run would be misleading
+        for old in [out_dir / "loss.png", *(out_dir / "overlays").glob("epoch_*.png")]:
+            old.unlink(missing_ok=True)
+    dataset = PairDataset(data, cfg)
+    overlays: list[Path] = []
+    model.train()
+    while step < total:
+        epoch, start = divmod(step, spe)
+        order = epoch_order(n_pairs, spe * cfg.batch_size, cfg.seed, epoch)
+        loader = torch.utils.data.DataLoader(
+            dataset,
+            batch_size=cfg.batch_size,
+            sampler=EpochSampler(order, epoch, start * cfg.batch_size),
+            num_workers=cfg.workers,
+            pin_memory=device == "cuda",
+            # A private generator: creating the iterator must not draw from the global one.
+            generator=torch.Generator().manual_seed(cfg.seed + epoch),
+        )
+        for raw in progress(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", total=spe - start):
+            t0 = time.perf_counter()
+            for g in opt.param_groups:
+                g["lr"] = learning_rate(cfg, step, total)
+            batch = prepare_batch(raw, cfg, data, device)
+            with torch.autocast(
+                device_type="cuda", dtype=dtype or torch.float32, enabled=dtype is not None
+            ):
+                terms = compute_losses(model, batch, cfg, epoch, step, vgg)
+            if not torch.isfinite(terms["loss"]):
+                raise FloatingPointError(
+                    f"discover: loss is {terms['loss'].item()} at step {step + 1} (epoch {epoch + 1}); "
+                    "lower lr or use precision: fp32"
+                )
+            opt.zero_grad(set_to_none=True)
+            scaler.scale(terms["loss"]).backward()
+            scaler.step(opt)
+            scaler.update()
+            step += 1
+            if device == "cuda":
+                torch.cuda.synchronize()
+            elapsed += time.perf_counter() - t0
+            values = {k: float(v.detach()) for k, v in terms.items()}
+            rows.append(
+                {
+                    "step": step,
+                    "epoch": epoch,
+                    **values,
+                    "lr": opt.param_groups[0]["lr"],
+                    "seconds": elapsed,
+                }
+            )
+            end_of_epoch = step % spe == 0
+            if end_of_epoch or (cfg.checkpoint_every and step % cfg.checkpoint_every == 0):
+                checkpoint()
+            if end_of_epoch and plots:
+                hist = pd.DataFrame(rows, columns=list(HISTORY_COLUMNS))
+                plotting.loss_curve(hist, out_dir / "loss.png")
+                overlays.append(
+                    plotting.training_overlay(
+                        model,
+                        data,
+                        cfg,
+                        device,
+                        out_dir / "overlays" / f"epoch_{epoch + 1:03d}.png",
+                        epoch + 1,
+                    )
+                )
+            if on_step is not None:
+                on_step(step, values)
+    if not rows:
+        raise RuntimeError("discover: training ran no steps")
+    history = pd.DataFrame(rows, columns=list(HISTORY_COLUMNS)).astype(
+        {"step": "int64", "epoch": "int32"}
+    )
+    info = {
+        "steps": step,
+        "epochs": cfg.epochs,
+        "steps_per_epoch": spe,
+        "pairs": n_pairs,
+        "samples": int(len(data.images)),
+        "recon_loss": recon_kind,
+        "device": device,
+        "precision": str(dtype).replace("torch.", "") if dtype else "fp32",
+        "train_seconds": round(elapsed, 2),
+        "crop_size": data.crop_size,
+        "final_loss": float(history["loss"].iloc[-1]),
+    }
+    model.eval()
+    return TrainResult(model, mcfg, history, info, overlays)
+
+
+def model_file(result: TrainResult) -> dict[str, Any]:
+    """The content of ``model.pt``: weights, resolved config and training facts."""
+    state = {k: v.detach().cpu().contiguous() for k, v in result.model.state_dict().items()}
+    return {
+        "format": MODEL_FORMAT,
+        "model": state,
+        "config": result.model_config,
+        "meta": result.info,
+    }

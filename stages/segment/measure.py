@@ -1,0 +1,112 @@
+"""Per-agent measurements (area, box, centroid, moment ellipse) and the tracks table."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import pyarrow as pa
+from scipy import ndimage
+
+from stages.segment import ABSENT, TRACKS_SCHEMA
+
+
+@dataclass
+class Shape:
+    """Measurements of one agent's mask in one frame (see the tracks contract)."""
+
+    area: int
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+    cx: float
+    cy: float
+    angle: float
+    major: float
+    minor: float
+
+
+ABSENT_SHAPE = Shape(0, -1, -1, -1, -1, math.nan, math.nan, math.nan, math.nan, math.nan)
+
+
+def measure(mask: np.ndarray, x_off: int = 0, y_off: int = 0) -> Shape:
+    """Measure a boolean mask whose top-left pixel is at ``(x_off, y_off)`` of the frame.
+
+    An empty mask gives :data:`ABSENT_SHAPE`.
+    """
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return ABSENT_SHAPE
+    m = cv2.moments(mask.astype(np.uint8), binaryImage=True)
+    area = int(m["m00"])
+    cx = m["m10"] / m["m00"]
+    cy = m["m01"] / m["m00"]
+    mu20, mu02, mu11 = m["mu20"] / area, m["mu02"] / area, m["mu11"] / area
+    common = math.sqrt(max(((mu20 - mu02) / 2) ** 2 + mu11**2, 0.0))
+    lam1 = (mu20 + mu02) / 2 + common
+    lam2 = max((mu20 + mu02) / 2 - common, 0.0)
+    angle = 0.5 * math.atan2(2 * mu11, mu20 - mu02)
+    if angle <= -math.pi / 2:
+        angle += math.pi
+    return Shape(
+        area=area,
+        x0=int(xs.min()) + x_off,
+        y0=int(ys.min()) + y_off,
+        x1=int(xs.max()) + 1 + x_off,
+        y1=int(ys.max()) + 1 + y_off,
+        cx=cx + x_off,
+        cy=cy + y_off,
+        angle=angle,
+        major=4 * math.sqrt(lam1),
+        minor=4 * math.sqrt(lam2),
+    )
+
+
+def measure_label_map(labels: np.ndarray, n_agents: int) -> dict[int, Shape]:
+    """Shapes of slots 1..n_agents in a label map (slots that are missing are absent)."""
+    out = {}
+    boxes = ndimage.find_objects(labels.astype(np.int32, copy=False), max_label=n_agents)
+    for slot, box in enumerate(boxes, start=1):
+        if box is None:
+            out[slot] = ABSENT_SHAPE
+            continue
+        ys, xs = box
+        out[slot] = measure(labels[box] == slot, xs.start, ys.start)
+    return out
+
+
+class TrackRows:
+    """Accumulates tracks rows column by column and emits Arrow tables."""
+
+    _COLUMNS = [f.name for f in TRACKS_SCHEMA]
+
+    def __init__(self, video_id: str):
+        self.video_id = video_id
+        self._cols: dict[str, list] = {c: [] for c in self._COLUMNS if c != "video_id"}
+
+    def __len__(self) -> int:
+        return len(self._cols["frame"])
+
+    def add(self, frame: int, agent: int, shape: Shape, score: float, flags: int) -> None:
+        """Append one row; an absent shape always carries the :data:`ABSENT` flag."""
+        if shape.area == 0:
+            flags |= ABSENT
+            score = 0.0
+        c = self._cols
+        c["frame"].append(frame)
+        c["agent"].append(agent)
+        for name in ("area", "x0", "y0", "x1", "y1", "cx", "cy", "angle", "major", "minor"):
+            c[name].append(getattr(shape, name))
+        c["score"].append(score)
+        c["flags"].append(flags)
+
+    def table(self) -> pa.Table:
+        """The rows so far as a table of :data:`TRACKS_SCHEMA`."""
+        arrays = [pa.array([self.video_id] * len(self), pa.string())]
+        for f in TRACKS_SCHEMA:
+            if f.name != "video_id":
+                arrays.append(pa.array(self._cols[f.name], f.type))
+        return pa.Table.from_arrays(arrays, schema=TRACKS_SCHEMA)

@@ -1,0 +1,313 @@
+"""The segment stage function: segment (or import) one video, write masks and tracks."""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import tempfile
+import time
+from collections import deque
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.masks import MASKS_SCHEMA, decode_label_map, encode_label_map, relabel
+from pipeline.progress import progress
+from pipeline.stage import StageContext
+from pipeline.video import iter_frames, prefetch, probe
+from stages.segment import RELINKED, SegmentConfig
+from stages.segment.background import SegmentError, fit_background
+from stages.segment.measure import ABSENT_SHAPE, TrackRows, measure
+from stages.segment.tracking import Tracker, relink
+
+log = logging.getLogger(__name__)
+
+BATCH = 256  # frames per Parquet row group of the masks file
+
+
+def run(ctx: StageContext) -> None:
+    """Write ``<video>.masks.parquet`` and ``<video>.tracks.parquet`` for ``ctx.video``."""
+    config: SegmentConfig = ctx.config
+    t0 = time.perf_counter()
+    if config.method == "background":
+        info = segment_video(
+            ctx.video.path,
+            ctx.video.id,
+            ctx.project.agents,
+            config,
+            masks_writer=lambda: ctx.table_writer("masks"),
+            work_dir=ctx.out_dir,
+            roi_mask=config.roi_mask_path(ctx.project),
+        )
+    else:
+        from stages.segment.importers import import_masks
+
+        info = import_masks(
+            config.method,
+            config.source_path(ctx.project, ctx.video),
+            ctx.video.path,
+            ctx.video.id,
+            ctx.project.agents,
+            config,
+            masks_writer=lambda: ctx.table_writer("masks"),
+        )
+    ctx.write_table("tracks", info.pop("tracks"))
+    info["seconds"] = round(time.perf_counter() - t0, 3)
+    ctx.info.update(info)
+
+
+class _ProvisionalMasks:
+    """Label maps with provisional slot numbers, spooled to a hidden Parquet file.
+
+    PNG encoding runs in a worker thread (OpenCV releases the GIL), at most ``pending``
+    frames behind, so memory stays bounded.
+    """
+
+    def __init__(self, work_dir: Path, video_id: str, pending: int = 8):
+        fd, name = tempfile.mkstemp(
+            prefix=f".{video_id}.masks.", suffix=".provisional", dir=work_dir
+        )
+        os.close(fd)
+        self.path = Path(name)
+        self.video_id = video_id
+        self._writer = pq.ParquetWriter(self.path, MASKS_SCHEMA)
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="png")
+        self._pending: deque = deque()
+        self._max_pending = pending
+        self._rows: list[tuple[int, int, int, bytes]] = []
+
+    def add(self, frame: int, labels: np.ndarray) -> None:
+        h, w = labels.shape
+        self._pending.append((frame, h, w, self._pool.submit(encode_label_map, labels)))
+        while len(self._pending) > self._max_pending:
+            self._collect()
+
+    def _collect(self) -> None:
+        frame, h, w, fut = self._pending.popleft()
+        self._rows.append((frame, h, w, fut.result()))
+        if len(self._rows) >= BATCH:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._rows:
+            return
+        frames, hs, ws, pngs = zip(*self._rows, strict=True)
+        self._writer.write_table(
+            pa.table(
+                {
+                    "video_id": pa.array([self.video_id] * len(frames), pa.string()),
+                    "frame": pa.array(frames, pa.int32()),
+                    "height": pa.array(hs, pa.int32()),
+                    "width": pa.array(ws, pa.int32()),
+                    "labels_png": pa.array(pngs, pa.binary()),
+                },
+                schema=MASKS_SCHEMA,
+            )
+        )
+        self._rows = []
+
+    def close(self) -> None:
+        while self._pending:
+            self._collect()
+        self._flush()
+        self._writer.close()
+
+    def batches(self) -> Iterator[pa.RecordBatch]:
+        yield from pq.ParquetFile(self.path).iter_batches(batch_size=BATCH)
+
+    def remove(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self.path.unlink(missing_ok=True)
+
+
+def segment_video(
+    path: Path,
+    video_id: str,
+    n_agents: int,
+    config: SegmentConfig,
+    masks_writer,
+    work_dir: Path,
+    roi_mask: Path | None = None,
+    stop: int | None = None,
+) -> dict:
+    """Segment and track a video with the background method.
+
+    Parameters
+    ----------
+    path
+        Video file or frame folder.
+    video_id
+        Id written into every row.
+    n_agents
+        Agent slots (``fixed``) or their maximum (``variable``).
+    config
+        The stage's settings.
+    masks_writer
+        Makes the :class:`pipeline.store.TableWriter` of the masks artifact (called once the
+        masks are ready, so a failed run leaves no temporary file).
+    work_dir
+        Folder for the provisional masks spool (the stage's output folder).
+    roi_mask
+        Resolved ``roi_mask`` image path.
+    stop
+        Segment only frames ``0 <= i < stop`` (benchmarks; the stage does whole videos).
+
+    Returns
+    -------
+    A dict of run facts for the manifest, plus ``"tracks"``: the tracks table.
+    """
+    t_start = time.perf_counter()
+    model = fit_background(
+        path,
+        n_agents,
+        method=config.background,
+        n_samples=config.background_frames,
+        polarity=config.polarity,
+        threshold=config.threshold,
+        low_threshold=config.low_threshold,
+        fill_holes=config.fill_holes,
+        edge_fraction=config.edge_fraction,
+        gain_compensation=config.gain_compensation,
+        open_radius=config.open_radius,
+        close_radius=config.close_radius,
+        roi=config.roi,
+        roi_mask=roi_mask,
+        animal_area=config.animal_area,
+        min_area_fraction=config.min_area_fraction,
+    )
+    tracker = Tracker(
+        n_agents,
+        model.animal_area,
+        mode=config.agents_mode,
+        max_speed=config.max_speed,
+        weight_distance=config.weight_distance,
+        weight_iou=config.weight_iou,
+        weight_area=config.weight_area,
+        max_missing=config.max_missing,
+        split=config.split,
+    )
+    n_hint = probe(path).n_frames if stop is None else stop
+    t_fit = time.perf_counter()
+    spool = _ProvisionalMasks(work_dir, video_id)
+    shapes: list[list] = []  # per frame: per provisional slot (Shape, score, flags)
+    cx, cy, feats, groups = [], [], [], []
+    try:
+        expected = 0
+        frames = iter_frames(path, stop=stop, gray=True, on_mismatch=config.frame_count_check)
+        for i, gray in progress(prefetch(frames), desc=f"segment {video_id}", total=n_hint):
+            if i != expected:
+                raise SegmentError(f"{path}: frame {i} arrived after frame {expected - 1}")
+            expected += 1
+            obs = tracker.update(i, model.blobs(gray), gray)
+            labels = np.zeros(gray.shape, np.uint8 if n_agents < 256 else np.uint16)
+            row, fx, fy, ff, fg = [], [], [], [], []
+            for slot, o in enumerate(obs, start=1):
+                seg = o.segment
+                if seg is None:
+                    row.append((ABSENT_SHAPE, 0.0, o.flags))
+                    fx.append(math.nan)
+                    fy.append(math.nan)
+                    ff.append((math.nan, math.nan, math.nan))
+                    fg.append(-1)
+                    continue
+                y1, x1 = seg.y0 + seg.mask.shape[0], seg.x0 + seg.mask.shape[1]
+                labels[seg.y0 : y1, seg.x0 : x1][seg.mask] = slot
+                shape = measure(seg.mask, seg.x0, seg.y0)
+                row.append((shape, math.exp(-o.cost), o.flags))
+                fx.append(shape.cx)
+                fy.append(shape.cy)
+                bright = float(gray[seg.y0 : y1, seg.x0 : x1][seg.mask].mean())
+                ff.append((shape.area, bright, shape.major))
+                fg.append(o.group)
+            spool.add(i, labels)
+            shapes.append(row)
+            cx.append(fx)
+            cy.append(fy)
+            feats.append(ff)
+            groups.append(fg)
+        spool.close()
+        t_pass = time.perf_counter()
+        n_frames = len(shapes)
+        if n_frames == 0:
+            raise SegmentError(f"{path}: the video has no frames")
+        cx_a, cy_a = np.array(cx, float), np.array(cy, float)
+        found = int(np.isfinite(cx_a).sum())
+        if found == 0:
+            raise SegmentError(
+                f"{path}: no animal found in any of {n_frames} frames (polarity "
+                f"{model.polarity}, threshold {model.threshold:.1f}, animal area "
+                f"{model.animal_area:.0f} px): set stages.segment polarity / threshold / roi"
+            )
+        if config.relink:
+            mapping, swaps = relink(
+                cx_a,
+                cy_a,
+                np.array(feats, float),
+                np.array(groups, int),
+                math.sqrt(model.animal_area),
+                margin=config.relink_margin,
+            )
+        else:
+            mapping, swaps = np.tile(np.arange(n_agents), (n_frames, 1)), []
+        swap_frames = {t for t, _ in swaps}
+        t_relink = time.perf_counter()
+        with masks_writer() as writer:
+            for batch in spool.batches():
+                writer.write(_remap_batch(batch, mapping))
+        rows = TrackRows(video_id)
+        for t, row in enumerate(shapes):
+            final = [None] * n_agents
+            for s, item in enumerate(row):
+                final[mapping[t, s]] = item
+            for slot, (shape, score, flags) in enumerate(final, start=1):
+                if t in swap_frames:
+                    flags |= RELINKED
+                rows.add(t, slot, shape, score, flags)
+    finally:
+        spool.remove()
+    tracks = rows.table()
+    flags = tracks.column("flags").to_numpy()
+    t_end = time.perf_counter()
+    return {
+        "tracks": tracks,
+        "frames": n_frames,
+        "method": "background",
+        "background": config.background,
+        "polarity": model.polarity,
+        "threshold": round(model.threshold, 2),
+        "animal_area": round(model.animal_area, 1),
+        "absent_rows": int((flags & 1).sum()),
+        "merged_rows": int((flags & 2 > 0).sum()),
+        "uncertain_rows": int((flags & 8 > 0).sum()),
+        "relinks": len(swaps),
+        "timing": {
+            "background_s": round(t_fit - t_start, 3),
+            "track_s": round(t_pass - t_fit, 3),
+            "relink_s": round(t_relink - t_pass, 3),
+            "write_s": round(t_end - t_relink, 3),
+        },
+    }
+
+
+def _remap_batch(batch: pa.RecordBatch, mapping: np.ndarray) -> pa.Table:
+    """Re-number the provisional label maps of a batch by ``mapping`` (F, N) where it is not identity."""
+    table = pa.Table.from_batches([batch])
+    frames = table.column("frame").to_numpy()
+    ident = np.arange(mapping.shape[1])
+    if all(np.array_equal(mapping[f], ident) for f in frames):
+        return table
+    pngs = table.column("labels_png").to_pylist()
+    out = []
+    for f, png in zip(frames, pngs, strict=True):
+        if np.array_equal(mapping[f], ident):
+            out.append(png)
+        else:
+            lut = {s + 1: int(mapping[f, s]) + 1 for s in range(mapping.shape[1])}
+            out.append(encode_label_map(relabel(decode_label_map(png), lut)))
+    idx = table.schema.get_field_index("labels_png")
+    return table.set_column(idx, "labels_png", pa.array(out, pa.binary()))

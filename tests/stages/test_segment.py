@@ -1,0 +1,317 @@
+"""The segment stage with ``method: background``: segmentation, identities, bad input.
+
+The fixture world is drawn here with OpenCV: same-appearance ellipses on a textured floor,
+written as a lossless frame folder (so ground truth is exact), with one pass-by in which the
+two animals touch while moving in opposite directions.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import yaml
+
+from evaluation.identity import mask_metrics
+from pipeline.config import ProjectError, load_project
+from pipeline.masks import masks_table, read_masks
+from pipeline.runner import Runner
+from pipeline.video import VideoError
+from stages.segment import ABSENT, MERGED, STAGE, TRACKS_SCHEMA, SegmentConfig
+from stages.segment.background import SegmentError
+
+W, H = 160, 128
+
+
+def ellipse_world(
+    n_frames: int = 48,
+    agents: int = 2,
+    seed: int = 0,
+    gap: int = 0,
+    appear: dict[int, int] | None = None,
+    tone: int = 70,
+    floor: int = 160,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frames (F, H, W, 3) uint8 and ground-truth label maps (F, H, W) of the ellipse world.
+
+    Agent 1 walks left to right above agent 2, who walks right to left; their bodies touch
+    (``gap`` rows between them, 0 = adjacent rows) while they pass. ``appear`` maps an
+    agent to the first frame it is in view.
+    """
+    rng = np.random.default_rng(seed)
+    tex = cv2.GaussianBlur(rng.normal(0, 1, (H, W)).astype(np.float32), (0, 0), 3)
+    base = np.clip(floor + 40 * tex, 0, 255)
+    a, b = 18, 8  # semi-axes
+    frames = np.zeros((n_frames, H, W, 3), np.uint8)
+    labels = np.zeros((n_frames, H, W), np.uint8)
+    yc = H // 2
+    for t in range(n_frames):
+        u = t / max(1, n_frames - 1)
+        centres = [
+            (20 + u * (W - 40), yc - b, 8 * math.sin(3 * u)),
+            (W - 20 - u * (W - 40), yc + b + 1 + gap, -8 * math.sin(3 * u)),
+        ][:agents]
+        img = base.copy()
+        lab = np.zeros((H, W), np.uint8)
+        for k, (cx, cy, ang) in enumerate(centres, start=1):
+            if appear and t < appear.get(k, 0):
+                continue
+            m = np.zeros((H, W), np.uint8)
+            cv2.ellipse(m, (round(cx), round(cy)), (a, b), ang, 0, 360, 1, -1)
+            inside = (m > 0) & (lab == 0)
+            lab[inside] = k
+            img[inside] = tone
+        img = img + rng.normal(0, 3, (H, W))
+        frames[t] = np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+        labels[t] = lab
+    return frames, labels
+
+
+def write_frames(folder: Path, frames: np.ndarray) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(folder / f"{i:05d}.png"), f)
+    return folder
+
+
+def write_project(
+    root: Path, videos: dict[str, Path], agents: int = 2, segment: dict | None = None, **extra
+) -> Path:
+    data = {
+        "workdir": "work",
+        "agents": agents,
+        "videos": [
+            {"id": vid, "path": str(path), "split": "train", **extra.get(vid, {})}
+            for vid, path in videos.items()
+        ],
+        "stages": {"segment": segment or {}},
+    }
+    p = root / "project.yaml"
+    p.write_text(yaml.safe_dump(data, sort_keys=False))
+    return p
+
+
+def run_segment(project_path: Path, video: str = "v") -> tuple[dict, Path]:
+    project = load_project(project_path)
+    runner = Runner(project)
+    manifest = runner.run_unit(runner.stages["segment"], video)
+    return manifest, project.workdir / "segment"
+
+
+@pytest.fixture(scope="module")
+def pass_by(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pass_by")
+    frames, labels = ellipse_world()
+    write_frames(root / "frames", frames)
+    gt = root / "gt.masks.parquet"
+    pq.write_table(masks_table("v", list(range(len(labels))), list(labels)), gt)
+    manifest, out = run_segment(write_project(root, {"v": root / "frames"}))
+    return root, labels, gt, manifest, out
+
+
+def test_pass_by_masks_and_identities(pass_by):
+    root, labels, gt, manifest, out = pass_by
+    m = mask_metrics(out / "v.masks.parquet", gt, 2)
+    assert min(m.iou.values()) >= 0.9, m.iou
+    assert m.idf1 >= 0.99
+    assert m.id_switches == 0
+    # the animals do touch: the ground truth has frames where the two bodies share an edge
+    touching = [
+        t
+        for t, g in enumerate(labels)
+        if (cv2.dilate((g == 1).astype(np.uint8), np.ones((3, 3), np.uint8)) & (g == 2)).any()
+    ]
+    assert len(touching) >= 3
+    tracks = pq.read_table(out / "v.tracks.parquet")
+    assert tracks.schema.equals(TRACKS_SCHEMA)
+    df = tracks.to_pandas()
+    assert len(df) == 2 * len(labels)
+    assert (df["flags"] & ABSENT).sum() == 0
+    merged = set(df.loc[(df["flags"] & MERGED) > 0, "frame"])
+    assert merged & set(touching), "touching frames were not flagged merged"
+    assert manifest["info"]["frames"] == len(labels)
+
+
+def test_tracks_measure_the_masks(pass_by):
+    _, _, _, _, out = pass_by
+    df = pq.read_table(out / "v.tracks.parquet").to_pandas()
+    frames, maps = read_masks(out / "v.masks.parquet")
+    t = 10
+    for agent in (1, 2):
+        row = df[(df.frame == t) & (df.agent == agent)].iloc[0]
+        ys, xs = np.nonzero(maps[t] == agent)
+        assert row.area == len(xs)
+        assert (row.x0, row.y0, row.x1, row.y1) == (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+        assert row.cx == pytest.approx(xs.mean(), abs=1e-3)
+        assert row.cy == pytest.approx(ys.mean(), abs=1e-3)
+        # a horizontal-ish 36 x 16 ellipse: major ~ 36, minor ~ 16, angle near 0
+        assert 30 < row.major < 42 and 12 < row.minor < 20
+        assert abs(row.angle) < 0.5
+        assert 0 < row.score <= 1
+
+
+def test_synth_world_same_appearance_touching(tmp_path):
+    synth = pytest.importorskip("evaluation.synth")
+    cfg = synth.SynthConfig(
+        agents=2, frames=150, videos=2, width=256, height=256, seed=0, appearance="same"
+    )
+    project_path = synth.make_dataset(tmp_path, cfg)
+    project = load_project(project_path)
+    runner = Runner(project)
+    video = project.videos[0]
+    runner.run_unit(runner.stages["segment"], video.id)
+    pred = project.workdir / "segment" / f"{video.id}.masks.parquet"
+    m = mask_metrics(pred, video.masks_gt, 2)
+    # Floors of what the method reaches on this world (see benchmarks/results/segment.md):
+    # its animals overlap heavily for long stretches, which a background method cannot
+    # resolve pixel-exactly.
+    assert min(m.iou.values()) >= 0.6, m.iou
+    assert m.idf1 >= 0.8, m.idf1
+
+
+def test_animal_appearing_later_is_absent_then_found(tmp_path):
+    frames, labels = ellipse_world(n_frames=30, appear={2: 12}, gap=30)
+    write_frames(tmp_path / "frames", frames)
+    _, out = run_segment(write_project(tmp_path, {"v": tmp_path / "frames"}))
+    df = pq.read_table(out / "v.tracks.parquet").to_pandas()
+    absent = df[(df["flags"] & ABSENT) > 0]
+    assert len(absent) == 12  # one slot for frames 0..11
+    assert (absent.area == 0).all() and absent.cx.isna().all() and (absent.x0 == -1).all()
+    assert (absent.score == 0).all()
+    gt = tmp_path / "gt.parquet"
+    pq.write_table(masks_table("v", list(range(len(labels))), list(labels)), gt)
+    m = mask_metrics(out / "v.masks.parquet", gt, 2)
+    assert min(m.iou.values()) >= 0.9
+
+
+def test_variable_mode_births(tmp_path):
+    frames, labels = ellipse_world(n_frames=24, appear={2: 10}, gap=30)
+    write_frames(tmp_path / "frames", frames)
+    _, out = run_segment(
+        write_project(
+            tmp_path, {"v": tmp_path / "frames"}, agents=3, segment={"agents_mode": "variable"}
+        )
+    )
+    df = pq.read_table(out / "v.tracks.parquet").to_pandas()
+    present = df[(df["flags"] & ABSENT) == 0]
+    assert set(present.agent) == {1, 2}  # the third slot is never used
+    assert present.groupby("agent").frame.min().to_dict() == {1: 0, 2: 10}
+
+
+def test_roi_excludes_outside(tmp_path):
+    frames, _ = ellipse_world(n_frames=20, gap=30)
+    write_frames(tmp_path / "frames", frames)
+    # only the upper half: agent 2 (lower) is outside the region of interest
+    _, out = run_segment(
+        write_project(
+            tmp_path, {"v": tmp_path / "frames"}, agents=1, segment={"roi": [0, 0, W, H // 2]}
+        )
+    )
+    _, maps = read_masks(out / "v.masks.parquet")
+    assert not maps[:, H // 2 :, :].any()
+    assert (maps[:, : H // 2] == 1).sum(axis=(1, 2)).min() > 300
+
+
+def test_dark_on_light_and_light_on_dark(tmp_path):
+    for name, tone, floor in (("dark", 60, 170), ("light", 200, 60)):
+        frames, labels = ellipse_world(n_frames=20, gap=30, tone=tone, floor=floor)
+        root = tmp_path / name
+        write_frames(root / "frames", frames)
+        manifest, out = run_segment(write_project(root, {"v": root / "frames"}))
+        expected = "dark-on-light" if name == "dark" else "light-on-dark"
+        assert manifest["info"]["polarity"] == expected
+        gt = root / "gt.parquet"
+        pq.write_table(masks_table("v", list(range(len(labels))), list(labels)), gt)
+        assert min(mask_metrics(out / "v.masks.parquet", gt, 2).iou.values()) >= 0.9
+
+
+def test_mp4_video_and_watershed_split(tmp_path):
+    frames, labels = ellipse_world(n_frames=40)
+    path = tmp_path / "v.mp4"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25, (W, H))
+    for f in frames:
+        writer.write(f)
+    writer.release()
+    _, out = run_segment(write_project(tmp_path, {"v": path}, segment={"split": "watershed"}))
+    gt = tmp_path / "gt.parquet"
+    pq.write_table(masks_table("v", list(range(len(labels))), list(labels)), gt)
+    m = mask_metrics(out / "v.masks.parquet", gt, 2)
+    assert min(m.iou.values()) >= 0.8  # lossy codec
+    assert m.idf1 >= 0.95
+
+
+def test_no_foreground_is_a_clear_error(tmp_path):
+    frames = np.full((12, H, W, 3), 128, np.uint8)
+    write_frames(tmp_path / "frames", frames)
+    project = write_project(tmp_path, {"v": tmp_path / "frames"})
+    with pytest.raises(SegmentError, match="no foreground"):
+        run_segment(project)
+    # a failed run leaves no artifact and no temporary file behind
+    assert not any((tmp_path / "work" / "segment").glob("*.parquet"))
+    assert not any(
+        p.name.endswith((".tmp", ".provisional")) for p in (tmp_path / "work").rglob("*")
+    )
+
+
+def test_corrupt_video_names_file_and_last_good_frame(tmp_path):
+    frames, _ = ellipse_world(n_frames=30, gap=30)
+    path = tmp_path / "v.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25, (W, H))
+    for f in frames:
+        writer.write(f)
+    writer.release()
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) * 2 // 3])
+    project = write_project(tmp_path, {"v": path})
+    with pytest.raises(VideoError, match=r"v\.avi.*last good frame \d+"):
+        run_segment(project)
+    # frame_count_check: warn keeps the frames that decode
+    project = write_project(tmp_path, {"v": path}, segment={"frame_count_check": "warn"})
+    manifest, out = run_segment(project)
+    assert 0 < manifest["info"]["frames"] < 30
+
+
+def test_unreadable_video(tmp_path):
+    path = tmp_path / "v.mp4"
+    path.write_bytes(b"not a video at all" * 100)
+    with pytest.raises(VideoError, match=r"v\.mp4.*cannot open"):
+        run_segment(write_project(tmp_path, {"v": path}))
+
+
+@pytest.mark.parametrize(
+    "section, key",
+    [
+        ({"threshold": 300}, "threshold"),
+        ({"low_threshold": 40, "threshold": 20}, "low_threshold"),
+        ({"roi": [10, 10, 5, 20]}, "roi"),
+        ({"method": "background", "source": "x/{video}"}, "source"),
+        ({"max_speed": 0}, "max_speed"),
+        ({"split": "magic"}, "split"),
+        ({"bogus": 1}, "bogus"),
+    ],
+)
+def test_config_errors_name_the_key(tmp_path, section, key):
+    frames, _ = ellipse_world(n_frames=3)
+    write_frames(tmp_path / "frames", frames)
+    with pytest.raises(ProjectError, match=key):
+        load_project(write_project(tmp_path, {"v": tmp_path / "frames"}, segment=section))
+
+
+def test_declaration_inputs(tmp_path):
+    frames, _ = ellipse_world(n_frames=3)
+    write_frames(tmp_path / "frames", frames)
+    (tmp_path / "deva" / "v" / "Annotations").mkdir(parents=True)
+    project = load_project(
+        write_project(tmp_path, {"v": tmp_path / "frames"}, segment={"method": "deva"})
+    )
+    inputs = STAGE.inputs(project, project.videos[0])
+    assert inputs[0] == project.videos[0].path
+    assert (tmp_path / "deva" / "v").resolve() in inputs
+    assert (tmp_path / "deva" / "v" / "Annotations").resolve() in inputs
+    assert STAGE.name == "segment" and STAGE.upstream == () and STAGE.per_video
+    assert [a.name for a in STAGE.artifacts] == ["masks", "tracks"]
+    assert SegmentConfig().method == "background"
