@@ -230,13 +230,17 @@ def read_table(path: str | Path, spec: TableSpec | None = None) -> pa.Table:
 
 
 class TableWriter:
-    """Write a Parquet artifact in row groups (bounded memory), committed atomically on close."""
+    """Write a Parquet artifact in row groups (bounded memory), committed atomically on close.
+
+    The temporary file is created with the first batch, so a writer that is never used
+    leaves nothing behind.
+    """
 
     def __init__(self, path: Path, spec: TableSpec):
         self.path = path
         self.spec = spec
-        self._ctx = atomic_path(path)
-        self._tmp = self._ctx.__enter__()
+        self._ctx = None
+        self._tmp: Path | None = None
         self._writer: pq.ParquetWriter | None = None
         self.rows = 0
 
@@ -245,6 +249,8 @@ class TableWriter:
         table = conform(table, self.spec)
         check_schema(table, self.spec, self.path)
         if self._writer is None:
+            self._ctx = atomic_path(self.path)
+            self._tmp = self._ctx.__enter__()
             self._writer = pq.ParquetWriter(self._tmp, table.schema)
         elif not table.schema.equals(self._writer.schema):
             raise ArtifactError(f"{self.path}: row batch schema differs from the first batch")
@@ -255,10 +261,11 @@ class TableWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if self._writer is not None:
-            self._writer.close()
-        elif exc_type is None:
-            raise ArtifactError(f"{self.path}: no rows were written")
+        if self._writer is None:
+            if exc_type is None:
+                raise ArtifactError(f"{self.path}: no rows were written")
+            return
+        self._writer.close()
         self._ctx.__exit__(exc_type, exc, tb)
 
 

@@ -61,10 +61,14 @@ QUICK_STAGES = {
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--workdir", default="bkind-demo", help="folder for the data, runs and report (default ./bkind-demo)"
+        "--workdir",
+        default="bkind-demo",
+        help="folder for the data, runs and report (default ./bkind-demo)",
     )
     parser.add_argument(
-        "--quick", action="store_true", help="a much smaller run (about a minute) to check the installation"
+        "--quick",
+        action="store_true",
+        help="a much smaller run (about a minute) to check the installation",
     )
 
 
@@ -98,11 +102,24 @@ def write_variant(data_yaml: Path, out: Path, name: str, stages: dict[str, dict[
 
 def headline(metrics, metric: str) -> float | None:
     """A project-level figure (no behaviour, no seed) from a metrics table."""
-    sel = metrics[(metrics["metric"] == metric) & metrics["seed"].isna() & metrics["behaviour"].isna()]
+    sel = metrics[
+        (metrics["metric"] == metric) & metrics["seed"].isna() & metrics["behaviour"].isna()
+    ]
     return float(sel["value"].iloc[0]) if len(sel) else None
 
 
-def run(args: argparse.Namespace) -> int:
+def run_demo(
+    out: Path,
+    synth: dict[str, Any],
+    stages: dict[str, dict[str, Any]],
+    variants: dict[str, dict[str, dict[str, Any]]] = VARIANTS,
+) -> tuple[Path, dict[str, Any]]:
+    """Make the synthetic data, run each variant project and write the comparison report.
+
+    Returns
+    -------
+    The report's path and, per variant, its ``metrics.parquet`` as a DataFrame.
+    """
     from evaluation.report import ReportData, write_report
     from evaluation.synth import SynthConfig, make_dataset
     from pipeline.config import load_project
@@ -110,13 +127,11 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.store import read_table
 
     t0 = time.perf_counter()
-    out = Path(args.workdir).resolve()
-    synth = dict(DEMO_SYNTH, **(QUICK_SYNTH if args.quick else {}))
-    stages = _merge(DEMO_STAGES, QUICK_STAGES if args.quick else {})
+    out = Path(out).resolve()
     log.info("demo: writing the synthetic dataset to %s", out / "data")
     data_yaml = make_dataset(out / "data", SynthConfig(**synth))
     results = {}
-    for name, change in VARIANTS.items():
+    for name, change in variants.items():
         path = write_variant(data_yaml, out, name, _merge(stages, change))
         log.info("demo: running the %s project (%s)", name, path.name)
         project = load_project(path)
@@ -124,11 +139,12 @@ def run(args: argparse.Namespace) -> int:
         results[name] = read_table(project.workdir / "evaluate" / "metrics.parquet").to_pandas()
     seconds = time.perf_counter() - t0
     report = out / "report.html"
+    first = next(iter(results))
     write_report(
         report,
         ReportData(
             title="bkind-multi demo: two identical synthetic mice",
-            metrics=results["bkind-multi"],
+            metrics=results[first],
             comparison=results,
             notes=[
                 f"Synthetic data: {synth}; stage settings: {stages}",
@@ -138,6 +154,15 @@ def run(args: argparse.Namespace) -> int:
             ],
         ),
     )
+    return report, results
+
+
+def run(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    synth = dict(DEMO_SYNTH, **(QUICK_SYNTH if args.quick else {}))
+    stages = _merge(DEMO_STAGES, QUICK_STAGES if args.quick else {})
+    report, results = run_demo(Path(args.workdir), synth, stages)
+    seconds = time.perf_counter() - t0
     print(f"\nbkind demo finished in {seconds:.0f} s. Report: {report}\n")
     print(f"{'project':<14} {'MAP (mean+-std)':>16} {'%-MSE keypoints':>16} {'%-MSE centroid':>15}")
     for name, m in results.items():
