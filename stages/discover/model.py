@@ -247,8 +247,12 @@ def render_gaussians(
     gx = torch.exp(-((g - mu[..., 0:1]) ** 2) / (2 * var))  # (B, N, K, size) along x
     gy = torch.exp(-((g - mu[..., 1:2]) ** 2) / (2 * var)) / math.sqrt(2 * math.pi * var)
     gy = gy * present[:, :, None, None].to(gy.dtype)
-    maps = gy[..., :, None] * gx[..., None, :]  # (B, N, K, size, size)
-    return maps.sum(1) if summed else maps.flatten(1, 2)
+    if summed:  # accumulate agent by agent: no (B, N, K, size, size) tensor
+        maps = gy[:, 0, :, :, None] * gx[:, 0, :, None, :]
+        for n in range(1, gy.shape[1]):
+            maps = maps + gy[:, n, :, :, None] * gx[:, n, :, None, :]
+        return maps
+    return (gy[..., :, None] * gx[..., None, :]).flatten(1, 2)
 
 
 # ----------------------------------------------------------------------------- reconstruction
