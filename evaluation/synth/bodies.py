@@ -79,10 +79,10 @@ class Coat:
 
 
 MOUSE_COATS = (
-    # same-appearance default: agouti brown, darker head, pink ears and tail
-    Coat(
-        (92, 78, 66), (118, 102, 88), (62, 52, 46), (176, 128, 124), (12, 10, 10), (150, 118, 112)
-    ),
+    # same-appearance default: agouti brown, darker head, greyish-pink ears and tail. Ears and
+    # tail are darker than the floor, as on real bedding: pinker ones of the floor's own
+    # luminance would be invisible in the grey-level videos most labs record.
+    Coat((92, 78, 66), (118, 102, 88), (62, 52, 46), (124, 94, 92), (12, 10, 10), (122, 98, 92)),
     # CalMS21-like black resident and white intruder
     Coat((38, 36, 36), (62, 58, 58), (22, 21, 21), (110, 84, 84), (4, 4, 4), (88, 74, 74)),
     Coat(

@@ -50,10 +50,18 @@ ACTOR, PARTNER = 0, 1
 # Stream ids of the seeded generators (seed, video, stream[, frame]).
 _SCHEDULE, _MOTION, _BACKGROUND, _CAMERA, _FRAME = 1, 2, 3, 4, 5
 
-# Centreline clearance between two agents' body axes, in body lengths. Less than the sum of
-# the half widths (~0.3), so bodies touch and overlap a little, as real animals do.
 _WING_REST = 0.3  # folded wings form a narrow V over the abdomen (radians from the axis)
-_CLEAR_DEFAULT, _CLEAR_CONTACT, _CLEAR_ATTACK = 0.32, 0.1, 0.03
+# Clearance between two agents' body axes at their closest points, as a fraction of the sum
+# of the bodies' half widths there (see _half_width): animals passing by just touch; during
+# contact (sniffing, investigation) they press into each other a little, the nose reaching
+# over the partner's flank or rump; in an attack they tussle and overlap more; a mount puts
+# one on the other's back. Fat mid-bodies keep apart while noses and rumps can meet.
+_CLEAR_DEFAULT, _CLEAR_CONTACT, _CLEAR_ATTACK = 0.95, 0.7, 0.45
+
+
+def _half_width(s: np.ndarray) -> np.ndarray:
+    """Typical half width (body lengths) at axis position ``s`` (-0.5 rear .. 0.5 front)."""
+    return 0.17 * np.sqrt(np.clip(1.0 - (2.0 * s) ** 2, 0.0, 1.0)) + 0.03
 
 
 class SynthFrame(NamedTuple):
@@ -595,6 +603,10 @@ class _Simulation:
         ca, cb = _segment_closest(a[ii], b[ii], a[jj], b[jj])
         sep = cb - ca
         dist = np.linalg.norm(sep, axis=1)
+        # axis positions of the closest points, -0.45..0.45 body lengths
+        si = np.sum((ca - pose[ii, :2]) * fwd[ii], axis=1) / L
+        sj = np.sum((cb - pose[jj, :2]) * fwd[jj], axis=1) / L
+        widths = _half_width(si) + _half_width(sj)
         clear = np.full(len(ii), _CLEAR_DEFAULT)
         for k, (i, j) in enumerate(zip(ii, jj, strict=True)):
             mi, mj = mode[i], mode[j]
@@ -609,7 +621,7 @@ class _Simulation:
                 "approach",
             ):
                 clear[k] = _CLEAR_CONTACT
-        deficit = np.maximum(clear * L - dist, 0.0)
+        deficit = np.maximum(clear * widths * L - dist, 0.0)
         if not deficit.any():
             return
         direction = np.where(

@@ -18,7 +18,9 @@ Outputs per video (see :data:`TRACKS_SCHEMA` and :data:`pipeline.masks.MASKS_SCH
     centroid is in pixels of the original frame; ``angle`` is the orientation of the major
     axis of the moment ellipse in radians, in (-pi/2, pi/2], measured from the +x axis
     towards +y (image rows go down); ``major`` and ``minor`` are full axis lengths
-    (4 sqrt(eigenvalue) of the pixel covariance, as in regionprops).
+    (4 sqrt(eigenvalue) of the pixel covariance, as in regionprops). ``score`` is
+    ``exp(-cost)`` of the identity assignment for ``method: background`` (1 = the detection
+    continues the agent perfectly) and the source's score for imports (1.0 when it has none).
 
 Flag bits of ``tracks.flags`` (an ``int32`` bit field):
 
@@ -176,7 +178,7 @@ class SegmentConfig:
     categories: list[int] = field(default_factory=list)
     agents_mode: Literal["fixed", "variable"] = "fixed"
     background: Literal["median", "mog2"] = "median"
-    background_frames: int = 40
+    background_frames: int = 24
     polarity: Literal["auto", "light-on-dark", "dark-on-light"] = "auto"
     threshold: float | None = None
     low_threshold: float | None = None

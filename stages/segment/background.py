@@ -117,12 +117,13 @@ class BackgroundModel:
         self._edge_kernel = _disk(2)
         # Candidate regions are found on a copy about 128 px across.
         self._scale = max(1, min(self.height, self.width) // 128)
-        self._gain_idx = None
+        # Gain is measured on a regular grid of about 2000 pixels: a strided view is much
+        # cheaper to read than a scattered sample, and animals cover as few of its points.
+        self._gain_step = (max(1, self.height // 45), max(1, self.width // 45))
+        self._bg_grid = None
         if self.background is not None:
-            rng = np.random.default_rng(0)
-            n = min(self.height * self.width, 2048)
-            self._gain_idx = rng.choice(self.height * self.width, n, replace=False)
-            self._bg_flat = self.background.ravel()[self._gain_idx].astype(np.float32) + 1.0
+            sy, sx = self._gain_step
+            self._bg_grid = self.background[::sy, ::sx].astype(np.float32) + 1.0
 
     @property
     def min_area(self) -> float:
@@ -142,13 +143,14 @@ class BackgroundModel:
     def gain(self, gray: np.ndarray) -> float:
         """Global brightness of ``gray`` relative to the background (flicker, lighting drift).
 
-        The median ratio over a fixed sample of pixels: animals cover too few of them to
+        The median ratio over a fixed grid of pixels: animals cover too few of them to
         move it.
         """
-        if self._gain_idx is None or not self.gain_compensation:
+        if self._bg_grid is None or not self.gain_compensation:
             return 1.0
-        vals = gray.ravel()[self._gain_idx].astype(np.float32) + 1.0
-        return float(np.median(vals / self._bg_flat))
+        sy, sx = self._gain_step
+        vals = gray[::sy, ::sx].astype(np.float32) + 1.0
+        return float(np.median(vals / self._bg_grid))
 
     def difference(self, gray: np.ndarray) -> np.ndarray:
         """Animal-minus-background contrast (uint8, 0 where the pixel is like the background)."""
@@ -321,7 +323,7 @@ def fit_background(
     n_agents: int,
     *,
     method: str = "median",
-    n_samples: int = 40,
+    n_samples: int = 24,
     polarity: str = "auto",
     threshold: float | None = None,
     low_threshold: float | None = None,

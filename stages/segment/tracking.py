@@ -282,7 +282,9 @@ def _log_gauss(pts: np.ndarray, mu: np.ndarray, cov: np.ndarray) -> np.ndarray:
     for j in range(len(mu)):
         inv = np.linalg.inv(cov[j])
         d = pts - mu[j]
-        maha = inv[0, 0] * d[:, 0] ** 2 + 2 * inv[0, 1] * d[:, 0] * d[:, 1] + inv[1, 1] * d[:, 1] ** 2
+        maha = (
+            inv[0, 0] * d[:, 0] ** 2 + 2 * inv[0, 1] * d[:, 0] * d[:, 1] + inv[1, 1] * d[:, 1] ** 2
+        )
         out[:, j] = -0.5 * maha - 0.5 * math.log(max(np.linalg.det(cov[j]), 1e-12))
     return out
 

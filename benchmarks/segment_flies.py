@@ -1,0 +1,300 @@
+"""Segment-stage benchmark on the shared fly videos (and the synthetic world).
+
+For each real video: identity consistency against SLEAP's thorax tracks (share of frames in
+which each agent slot's mask contains the same SLEAP track's thorax, after the best global
+slot-to-track assignment), throughput as a ratio to decode-only throughput of the same video
+in the same run, and peak memory (RSS, in subprocesses) on all frames against the first 300.
+Overlay pictures go to ``docs/segment_<video>.png``. The synthetic section scores masks and
+identities against exact ground truth.
+
+Usage::
+
+    nice -n 10 .venv/bin/python benchmarks/segment_flies.py [--data ../shared/data/flies]
+
+Prints a markdown table and writes it to ``benchmarks/results/segment.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+VIDEOS = {
+    "fly_pair_3000": ("fly_pair_3000.mp4", "fly_pair_3000.analysis.h5"),
+    "centered_pair_low_quality": ("centered_pair_low_quality.mp4", "centered_pair_predictions.slp"),
+}
+
+
+def thorax_analysis_h5(path: Path) -> pd.DataFrame:
+    """Thorax points per frame and track from a SLEAP analysis HDF5 (tracks: T, 2, nodes, F)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        tracks = f["tracks"][:]
+        nodes = [n.decode() if isinstance(n, bytes) else str(n) for n in f["node_names"][:]]
+    k = nodes.index("thorax")
+    rows = [
+        (fr, t, tracks[t, 0, k, fr], tracks[t, 1, k, fr])
+        for t in range(tracks.shape[0])
+        for fr in range(tracks.shape[3])
+    ]
+    return pd.DataFrame(rows, columns=["frame", "track", "x", "y"])
+
+
+def thorax_slp(path: Path) -> pd.DataFrame:
+    """Thorax points of tracks 0 and 1 from a SLEAP .slp labels file (predicted points)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        md = json.loads(f["metadata"].attrs["json"])
+        names = [md["nodes"][n["id"]]["name"] for n in md["skeletons"][0]["nodes"]]
+        k = names.index("thorax")
+        frames, inst, pts = f["frames"][:], f["instances"][:], f["pred_points"][:]
+    rows = []
+    for fr in frames:
+        for i in range(fr["instance_id_start"], fr["instance_id_end"]):
+            it = inst[i]
+            if it["track"] not in (0, 1):
+                continue  # short fragments
+            p = pts[it["point_id_start"] + k]
+            x, y = (p["x"], p["y"]) if p["visible"] else (np.nan, np.nan)
+            rows.append((int(fr["frame_idx"]), int(it["track"]), x, y))
+    return pd.DataFrame(rows, columns=["frame", "track", "x", "y"])
+
+
+def segment(video: Path, out_dir: Path, stop: int | None = None) -> dict:
+    """Run the background segmenter on ``video`` (2 agents) into ``out_dir``."""
+    from pipeline.masks import MASKS_SCHEMA
+    from pipeline.store import TableSpec, TableWriter
+    from stages.segment import SegmentConfig
+    from stages.segment.run import segment_video
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    masks = out_dir / f"{video.stem}.masks.parquet"
+    info = segment_video(
+        video,
+        video.stem,
+        2,
+        SegmentConfig(),
+        lambda: TableWriter(masks, TableSpec(MASKS_SCHEMA)),
+        out_dir,
+        stop=stop,
+    )
+    info["tracks"].to_pandas().to_parquet(out_dir / f"{video.stem}.tracks.parquet")
+    info["masks"] = str(masks)
+    del info["tracks"]
+    return info
+
+
+def memory_child(video: str, stop: int | None) -> None:
+    """Subprocess entry: segment, then print the peak RSS (MiB) as JSON."""
+    with tempfile.TemporaryDirectory() as d:
+        t = time.perf_counter()
+        info = segment(Path(video), Path(d), stop)
+        seconds = time.perf_counter() - t
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"peak_mib": peak, "frames": info["frames"], "seconds": seconds}))
+
+
+def peak_memory(video: Path, stop: int | None) -> dict:
+    cmd = [sys.executable, __file__, "--memory-child", str(video)]
+    if stop is not None:
+        cmd += ["--stop", str(stop)]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=ROOT)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def decode_seconds(video: Path) -> tuple[int, float]:
+    from pipeline.video import iter_frames
+
+    t = time.perf_counter()
+    n = sum(1 for _ in iter_frames(video, gray=True))
+    return n, time.perf_counter() - t
+
+
+def overlay(video: Path, masks: Path, out_png: Path, n: int = 4) -> None:
+    """A row of frames (including merged ones) with mask outlines and agent ids."""
+    import cv2
+    import pyarrow.parquet as pq
+
+    from pipeline.masks import decode_label_map
+    from pipeline.video import read_frames
+
+    tracks = pd.read_parquet(masks.with_name(masks.name.replace(".masks", ".tracks")))
+    merged = sorted(set(tracks.loc[(tracks["flags"] & 2) > 0, "frame"]))
+    n_frames = int(tracks["frame"].max()) + 1
+    picks = [int(n_frames * 0.1), int(n_frames * 0.5)]
+    if merged:
+        picks += [merged[len(merged) // 3], merged[2 * len(merged) // 3]]
+    picks = sorted(set(picks))[:n]
+    imgs = read_frames(video, picks)
+    table = pq.read_table(masks, filters=[("frame", "in", picks)]).to_pandas()
+    colours = [(255, 80, 80), (80, 220, 80), (80, 160, 255), (255, 220, 60)]
+    tiles = []
+    for f, img in zip(picks, imgs, strict=True):
+        lab = decode_label_map(table.loc[table.frame == f, "labels_png"].iloc[0])
+        vis = img.copy()
+        for slot in range(1, int(lab.max()) + 1):
+            m = (lab == slot).astype(np.uint8)
+            cnts, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            c = colours[(slot - 1) % len(colours)]
+            cv2.drawContours(vis, cnts, -1, c, max(1, img.shape[0] // 400))
+            ys, xs = np.nonzero(m)
+            if len(xs):
+                scale = img.shape[0] / 500
+                cv2.putText(
+                    vis,
+                    str(slot),
+                    (int(xs.mean()) + 8, int(ys.min()) - 4),
+                    cv2.FONT_HERSHEY_SIMPLEX,
+                    scale,
+                    c,
+                    max(1, int(2 * scale)),
+                    cv2.LINE_AA,
+                )
+        flag = " merged" if f in merged else ""
+        cv2.putText(
+            vis, f"frame {f}{flag}", (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2
+        )
+        tiles.append(cv2.resize(vis, (384, 384), interpolation=cv2.INTER_AREA))
+    cv2.imwrite(str(out_png), cv2.cvtColor(np.hstack(tiles), cv2.COLOR_RGB2BGR))
+
+
+def synth_rows(frames: int) -> list[str]:
+    import yaml
+
+    from evaluation.identity import mask_metrics
+    from evaluation.synth import SynthConfig, make_dataset
+
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        for body in ("mouse", "fly"):
+            cfg = SynthConfig(
+                agents=2,
+                frames=frames,
+                videos=2,
+                width=256,
+                height=256,
+                seed=0,
+                appearance="same",
+                body=body,
+            )
+            project = make_dataset(Path(d) / body, cfg)
+            entries = yaml.safe_load(project.read_text())["videos"]
+            for e in entries:
+                video = project.parent / e["path"]
+                info = segment(video, Path(d) / body / "seg")
+                m = mask_metrics(info["masks"], project.parent / e["masks_gt"], 2)
+                iou = " / ".join(f"{m.iou[k]:.3f}" for k in sorted(m.iou))
+                rows.append(
+                    f"| synth {body} {e['id']} ({frames} frames, same appearance) | {iou} | "
+                    f"{m.idf1:.3f} | {m.id_switches} | {info['merged_rows'] // 2} |"
+                )
+    return rows
+
+
+NOTES = """\
+Notes. Synthetic world (defaults since 2026-12-15: bodies keep apart by their width profile,
+pressing in a little during contact and overlapping in attacks and mounts; ears and tail of
+the same-appearance mouse darker than the floor): the animals still touch in about 60-67% of
+frames. What keeps the figures below the issue's 0.9 / 0.99 is the mount bout (10-12% of a
+300-frame clip, 5-8% of 900 frames): the mounted animal's visible part is a sliver that no
+background split recovers (IoU 0.1-0.5 there, unmatched at IoU 0.5 for IDF1); an attack
+tussle can swap the two identical animals inside a merged blob, and same-looking animals
+carry no appearance cue to relink them: the relinker's area / brightness / length cues then
+decide on posture noise (synth00 at 900 frames: IoU 0.54, IDF1 0.59 from two swaps).
+Thin tail tips and blurred edges cap the IoU of a separate animal at about 0.93. Synthetic
+flies score lower still: their light wings are the opposite polarity of their dark bodies. Throughput on this shared machine is dominated by
+contention (load average well above the 2 cores); decode-only and segmentation were timed
+back to back in one process.
+"""
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "flies"))
+    ap.add_argument("--memory-child")
+    ap.add_argument("--stop", type=int)
+    ap.add_argument("--synth-frames", type=int, default=300)
+    args = ap.parse_args()
+    if args.memory_child:
+        memory_child(args.memory_child, args.stop)
+        return
+    from evaluation.identity import keypoint_consistency
+
+    data = Path(args.data)
+    lines = [
+        "| video | frames | identity consistency (strict / among covered points) | decode fps | segment fps | ratio | peak RSS all / first 300 (MiB) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    with tempfile.TemporaryDirectory() as d:
+        for name, (vname, tname) in VIDEOS.items():
+            video = data / vname
+            n, dec = decode_seconds(video)
+            t = time.perf_counter()
+            info = segment(video, Path(d))
+            seg = time.perf_counter() - t
+            pts = (
+                thorax_analysis_h5(data / tname)
+                if tname.endswith(".h5")
+                else thorax_slp(data / tname)
+            )
+            k = keypoint_consistency(info["masks"], pts, 2)
+            ident = k.consistency / k.covered if k.covered else float("nan")
+            mem_all = peak_memory(video, None)
+            mem_300 = peak_memory(video, 300)
+            overlay(video, Path(info["masks"]), ROOT / "docs" / f"segment_{name}.png")
+            lines.append(
+                f"| {name} | {n} | {k.consistency:.4f} / {ident:.4f} (covered {k.covered:.4f}) | "
+                f"{n / dec:.0f} | {n / seg:.0f} | {dec / seg:.2f} | "
+                f"{mem_all['peak_mib']:.0f} / {mem_300['peak_mib']:.0f} "
+                f"(+{100 * (mem_all['peak_mib'] / mem_300['peak_mib'] - 1):.0f}%) |"
+            )
+            print(lines[-1], flush=True)
+            print(
+                f"  {name}: timing {info['timing']}, merged rows {info['merged_rows']}", flush=True
+            )
+    synth = [
+        "| synthetic video | mean mask IoU per agent | IDF1 | ID switches | merged frames |",
+        "|---|---|---|---|---|",
+        *synth_rows(args.synth_frames),
+    ]
+    load = os.getloadavg()
+    header = (
+        f"Segment stage (`method: background`, defaults), {datetime.now().astimezone():%Y-%m-%d %H:%M %Z}; "
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, no GPU, "
+        f"shared with other jobs (load average {load[0]:.1f} at the end); `nice -n 10`.\n"
+    )
+    text = (
+        "## Segment ingest\n\n" + header + "\n" + "\n".join(lines) + "\n\n"
+        "Identity consistency: share of (frame, SLEAP track) pairs whose thorax lies in the mask "
+        "of the slot assigned to that track (one global assignment); *covered*: share whose "
+        "thorax lies in any agent's mask. Ratio: decode-only time / segment time, same video, "
+        "same run (segment time includes sampling the background). Overlays: "
+        + ", ".join(f"`docs/segment_{n}.png`" for n in VIDEOS)
+        + ".\n\n"
+        + "\n".join(synth)
+        + "\n\n"
+        + NOTES
+    )
+    print(text)
+    (ROOT / "benchmarks" / "results" / "segment.md").write_text(text)
+
+
+if __name__ == "__main__":
+    main()
