@@ -88,6 +88,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("bkind: interrupted; finished artifacts are kept, the rest is stale", file=sys.stderr)
         return 130
+    finally:
+        from pipeline.distributed import shutdown
+
+        shutdown()
 
 
 if __name__ == "__main__":

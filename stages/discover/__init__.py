@@ -112,8 +112,19 @@ class DiscoverConfig:
     crop_scale
         See ``crop_size``.
     align
-        ``major_axis`` rotates each crop so the mask's long axis is horizontal; ``none`` keeps the
-        frame's orientation.
+        ``heading`` rotates each crop so the agent's heading (the segment tracks' ``heading``
+        column: the long axis with its head/tail sign resolved from the motion) points to +x,
+        the right of the crop; ``major_axis`` makes the mask's long axis horizontal but leaves
+        the head on either side (a 180-degree ambiguity); ``none`` keeps the frame's
+        orientation. In the issue-10 prototype on real flies, ``heading`` crops gave keypoints
+        42% (cp) and 89% (fp) below the mask-centroid %-MSE; without the sign most of the gain
+        on cp was lost (0.056 against 0.034 %-MSE).
+    crop_window
+        Training pairs in crop mode: ``same`` cuts frame t+T with the window (centre and
+        rotation) of the agent at t, so the body's motion between the frames shows in the
+        reconstruction target, as in the issue-10 prototype; ``own`` cuts each frame around
+        the agent's own pose at that time (the motion is cancelled, only the pose change
+        remains). Inference always uses each frame's own window.
     frame_gap
         T of the frame pairs (t, t+T); a list trains on several gaps.
     frame_stride
@@ -202,7 +213,8 @@ class DiscoverConfig:
     input: Literal["frame", "crop"] = "frame"
     crop_size: float | None = None
     crop_scale: float = 1.2
-    align: Literal["none", "major_axis"] = "none"
+    align: Literal["none", "major_axis", "heading"] = "none"
+    crop_window: Literal["same", "own"] = "same"
     frame_gap: int | tuple[int, ...] = 6
     frame_stride: int = 1
 
@@ -342,4 +354,5 @@ STAGE = Stage(
     videos=_train_videos,
     inputs=_inputs,
     description="self-supervised keypoint discovery (B-KinD-multi; masking: none = B-KinD)",
+    distributed=True,  # torchrun: DistributedDataParallel, rank 0 writes (stages.discover.train)
 )

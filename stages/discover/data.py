@@ -9,17 +9,20 @@ Samples:
 
 - ``input: frame``: one sample per frame; its label map keeps the agent slots (0 background,
   n = agent n); a pair is (t, t+T) for every gap T.
-- ``input: crop``: one sample per frame and agent present in it: the crop around that agent
-  (:func:`stages.discover.geometry.agent_crop`) and a 0/1 map of that agent alone (other agents in
-  the crop are background); a pair is (agent n at t, agent n at t+T), each frame cropped around
-  the agent's own position and orientation at that time.
+- ``input: crop``: samples are crops around one agent
+  (:func:`stages.discover.geometry.agent_crop`) with a 0/1 map of that agent alone (other agents
+  in the crop are background); a pair is (agent n at t, agent n at t+T). With ``crop_window:
+  same`` both frames are cut with the window of the agent at t (frame t+T's crop in that window
+  is a sample of its own), so the agent's motion shows in the pair; with ``own`` each frame is
+  cut around the agent's own pose at that time. ``align: heading`` takes each agent's heading
+  from the segment tracks (``VideoSource.tracks``).
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -41,11 +44,12 @@ class DataError(ValueError):
 
 @dataclass(frozen=True)
 class VideoSource:
-    """One training video and its masks file."""
+    """One training video, its masks file and (for ``align: heading``) its tracks file."""
 
     video_id: str
     video: Path
     masks: Path
+    tracks: Path | None = None
 
 
 @dataclass
@@ -61,7 +65,8 @@ class TrainingData:
     pairs
         (P, 2) rows of ``images`` forming (I_t, I_t+T) pairs.
     index
-        (M, 3) int64: video number, frame and agent (0 in frame mode) of each sample.
+        (M, 3) int64: video number, frame and agent (0 in frame mode) of each sample (with
+        ``crop_window: same`` a frame can have several samples: one per window it is cut with).
     mode
         ``frame`` or ``crop``.
     n_agents
@@ -95,17 +100,42 @@ def _mask_frames(path: Path) -> np.ndarray:
     return frames.astype(np.int64)
 
 
-def _poses(path: Path, n_agents: int, wanted: set[int]) -> dict[tuple[int, int], Pose]:
-    """Pose of every agent in the wanted frames of one masks file."""
+def _poses(
+    path: Path, n_agents: int, wanted: set[int], headings: dict[tuple[int, int], float] | None
+) -> dict[tuple[int, int], Pose]:
+    """Pose of every agent in the wanted frames of one masks file (with its heading, if given)."""
     poses: dict[tuple[int, int], Pose] = {}
     for f, lab in progress(iter_masks(path), desc=f"poses {path.name}"):
         if f not in wanted:
             continue
         for a in range(1, n_agents + 1):
             pose = mask_pose(lab == a)
-            if pose is not None:
-                poses[(f, a)] = pose
+            if pose is None:
+                continue
+            if headings is not None:
+                h = headings.get((f, a), float("nan"))
+                if not np.isfinite(h):
+                    raise DataError(
+                        f"{path}: frame {f}: agent {a} has a mask but no heading in the segment "
+                        "tracks (re-run segment: masks and tracks disagree)"
+                    )
+                pose = replace(pose, heading=h)
+            poses[(f, a)] = pose
     return poses
+
+
+def read_headings(path: Path) -> dict[tuple[int, int], float]:
+    """``(frame, agent) -> heading`` of a segment tracks file (absent agents are left out)."""
+    try:
+        t = pq.read_table(path, columns=["frame", "agent", "heading"])
+    except Exception as exc:
+        raise DataError(
+            f"{path}: cannot read the tracks' frame, agent and heading columns ({exc}); "
+            "align: heading needs the segment stage's tracks (re-run segment)"
+        ) from exc
+    f, a, h = (t.column(c).to_numpy(zero_copy_only=False) for c in ("frame", "agent", "heading"))
+    ok = np.isfinite(h)
+    return {(int(fi), int(ai)): float(hi) for fi, ai, hi in zip(f[ok], a[ok], h[ok], strict=True)}
 
 
 def _allocate(
@@ -164,7 +194,12 @@ def build_training_data(
         if not gap_pairs:
             continue
         needed = sorted({f for p in gap_pairs for f in p})
-        poses = _poses(src.masks, n_agents, set(needed)) if crop else {}
+        headings = None
+        if crop and cfg.align == "heading":
+            if src.tracks is None:
+                raise DataError(f"{src.video_id}: align: heading needs the segment tracks file")
+            headings = read_headings(src.tracks)
+        poses = _poses(src.masks, n_agents, set(needed), headings) if crop else {}
         plans.append((vi, src, info, gap_pairs, needed, poses))
     crop_size = None
     if crop:
@@ -174,18 +209,20 @@ def build_training_data(
         crop_size = float(cfg.crop_size or cfg.crop_scale * 2 * np.percentile(radii, 95))
         log.info("crop size %.1f frame pixels", crop_size)
 
-    keys: list[tuple[int, int, int]] = []
-    pair_keys: list[tuple[tuple[int, int, int], tuple[int, int, int]]] = []
+    # A sample key is (video, frame, agent, frame whose window cuts it); frame mode: agent 0.
+    same = crop and cfg.crop_window == "same"
+    keys: list[tuple[int, int, int, int]] = []
+    pair_keys: list[tuple[tuple[int, int, int, int], tuple[int, int, int, int]]] = []
     for vi, _src, _info, gap_pairs, needed, poses in plans:
         if crop:
             for t, u in gap_pairs:
                 for a in range(1, n_agents + 1):
                     if (t, a) in poses and (u, a) in poses:
-                        pair_keys.append(((vi, t, a), (vi, u, a)))
+                        pair_keys.append(((vi, t, a, t), (vi, u, a, t if same else u)))
             keys.extend(sorted({k for pk in pair_keys for k in pk if k[0] == vi}))
         else:
-            pair_keys.extend(((vi, t, 0), (vi, u, 0)) for t, u in gap_pairs)
-            keys.extend((vi, f, 0) for f in needed)
+            pair_keys.extend(((vi, t, 0, t), (vi, u, 0, u)) for t, u in gap_pairs)
+            keys.extend((vi, f, 0, f) for f in needed)
     if not pair_keys:
         gaps = ", ".join(map(str, cfg.gaps()))
         raise DataError(
@@ -199,6 +236,9 @@ def build_training_data(
     labels = _allocate((len(keys), size, size), cfg.cache_mb, used, cache_dir, "labels")
 
     # Pass 2: decode each video once, in order, and fill the cache.
+    by_frame: dict[tuple[int, int], list[tuple[int, int, int]]] = {}
+    for r, (vi, f, a, wf) in enumerate(keys):
+        by_frame.setdefault((vi, f), []).append((a, wf, r))
     for vi, src, _info, _gap_pairs, needed, poses in plans:
         wanted = set(needed)
         frames_iter = iter_frames(src.video, needed[0], needed[-1] + 1)
@@ -220,14 +260,12 @@ def build_training_data(
                     f"video {src.video} is {img.shape[1]}x{img.shape[0]}"
                 )
             if crop:
-                for a in range(1, n_agents + 1):
-                    r = row.get((vi, f, a))
-                    if r is not None:
-                        images[r], labels[r], _ = agent_crop(
-                            img, lab, a, poses[(f, a)], crop_size, size, cfg.align
-                        )
+                for a, wf, r in by_frame.get((vi, f), []):
+                    images[r], labels[r], _ = agent_crop(
+                        img, lab, a, poses[(wf, a)], crop_size, size, cfg.align
+                    )
             else:
-                r = row[(vi, f, 0)]
+                r = row[(vi, f, 0, f)]
                 images[r], affine = letterbox_image(img, size, cfg.letterbox)
                 lab8 = np.where(lab <= n_agents, lab, 0).astype(np.uint8)
                 labels[r] = warp_labels(lab8, affine, size)
@@ -237,7 +275,7 @@ def build_training_data(
         images=images,
         labels=labels,
         pairs=pairs,
-        index=np.array(keys, dtype=np.int64),
+        index=np.array(keys, dtype=np.int64).reshape(-1, 4)[:, :3],
         mode="crop" if crop else "frame",
         n_agents=n_agents,
         crop_size=crop_size,

@@ -148,14 +148,42 @@ def letterbox_image(
 
 @dataclass(frozen=True)
 class Pose:
-    """Centroid, long-axis angle and extent of one agent's mask (frame pixels)."""
+    """Centroid, long-axis angle, extent and heading of one agent's mask (frame pixels).
+
+    Attributes
+    ----------
+    cx, cy
+        Centroid.
+    theta
+        Direction of the mask's major axis in radians (from +x towards +y), in (-pi/2, pi/2].
+    radius
+        Distance from the centroid to the farthest mask pixel, plus half a pixel.
+    heading
+        Direction the agent faces (radians, same convention; ``theta`` or ``theta + pi``), from
+        the segment tracks (:mod:`stages.segment.heading`); NaN when not known.
+    """
 
     cx: float
     cy: float
-    theta: (
-        float  # radians, direction of the mask's major axis (from +x towards +y), in (-pi/2, pi/2]
-    )
-    radius: float  # distance from the centroid to the farthest mask pixel, plus half a pixel
+    theta: float
+    radius: float
+    heading: float = float("nan")
+
+
+def crop_angle(pose: Pose, align: str) -> float:
+    """The frame direction (radians) that a crop with this ``align`` turns to +x.
+
+    ``heading`` needs a finite ``pose.heading`` (``ValueError`` otherwise).
+    """
+    if align == "none":
+        return 0.0
+    if align == "major_axis":
+        return pose.theta
+    if align == "heading":
+        if not np.isfinite(pose.heading):
+            raise ValueError("align: heading needs the agent's heading (from the segment tracks)")
+        return pose.heading
+    raise ValueError(f"align: unknown value {align!r} (none, major_axis or heading)")
 
 
 def mask_pose(mask: np.ndarray) -> Pose | None:
@@ -181,9 +209,13 @@ def agent_crop(
     out_size: int,
     align: str,
 ) -> tuple[np.ndarray, np.ndarray, Affine]:
-    """Crop one agent: image, its own 0/1 mask (other agents excluded) and the frame->crop map."""
-    theta = pose.theta if align == "major_axis" else 0.0
-    affine = crop_affine(pose.cx, pose.cy, theta, crop_size, out_size)
+    """Crop one agent: image, its own 0/1 mask (other agents excluded) and the frame->crop map.
+
+    The window is centred on ``pose``'s centroid and turned by :func:`crop_angle` (``heading``:
+    the agent faces +x); ``labels`` may be of another frame than ``pose`` (the training pairs
+    of ``crop_window: same`` cut frame t+T with the window of frame t).
+    """
+    affine = crop_affine(pose.cx, pose.cy, crop_angle(pose, align), crop_size, out_size)
     img = warp_image(frame, affine, out_size)
     own = warp_labels((labels == agent).astype(np.uint8), affine, out_size)
     return img, own, affine

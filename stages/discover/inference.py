@@ -105,9 +105,12 @@ def predict(
     n_agents
         Agent slots to report (1..n_agents).
     tracks
-        Optional, crop mode only: ``{"cx", "cy", "angle"}`` arrays (B, n_agents) giving the crop
-        centre (frame pixels) and long-axis angle (radians, from +x towards +y, y down) instead of
-        the pose computed from the label map; NaN = agent absent.
+        Crop mode only: ``{"cx", "cy", "angle", "heading"}`` arrays (B, n_agents) of the segment
+        tracks' columns, giving the crop centre (frame pixels), long-axis angle and heading
+        (radians, from +x towards +y, y down) instead of the pose computed from the label map;
+        NaN = agent absent. ``heading`` is needed, and the whole argument required, when the
+        model was trained with ``align: heading`` (the heading's sign comes from the motion
+        over time, which one frame's label map cannot give); otherwise it may be left out.
 
     Returns
     -------
@@ -129,6 +132,15 @@ def predict(
     b = len(frames)
     per_agent = config["masking"] == "per_agent"
     if config["input"] == "crop":
+        if config["align"] == "heading":
+            missing = (
+                ["tracks"] if tracks is None else [c for c in _TRACK_COLUMNS if c not in tracks]
+            )
+            if missing:
+                raise ValueError(
+                    f"predict: the model was trained with align: heading; pass tracks with "
+                    f"{', '.join(_TRACK_COLUMNS)} (missing: {', '.join(missing)})"
+                )
         agents = np.arange(1, n_agents + 1, dtype=np.int16)
         jobs: list[tuple[int, int, Affine]] = []
         crops, owns = [], []
@@ -187,15 +199,19 @@ def predict(
     return out
 
 
+_TRACK_COLUMNS = ("cx", "cy", "angle", "heading")
+
+
 def _pose(
     labels: np.ndarray, agent: int, i: int, tracks: dict[str, np.ndarray] | None
 ) -> Pose | None:
     if tracks is None:
         return mask_pose(labels == agent)
     cx, cy, th = (float(np.asarray(tracks[c])[i, agent - 1]) for c in ("cx", "cy", "angle"))
+    heading = float(np.asarray(tracks["heading"])[i, agent - 1]) if "heading" in tracks else np.nan
     if not np.isfinite([cx, cy, th]).all():
         return None
-    return Pose(cx, cy, th, float("nan"))
+    return Pose(cx, cy, th, float("nan"), heading)
 
 
 def _empty(b: int, n: int, k: int) -> dict[str, np.ndarray]:
@@ -218,3 +234,42 @@ def _fill(
     )
     out["confidence"][i, n] = conf.float().cpu().numpy()
     out["present"][i, n] = True
+
+
+def tracks_by_frame(table: Any, n_agents: int) -> dict[str, np.ndarray]:
+    """A segment tracks table as ``{"cx", "cy", "angle", "heading"}`` arrays (F, n_agents).
+
+    Row f, column n holds frame f, agent slot n + 1; frames or agents without a row are NaN.
+    The result, indexed by a batch's frame numbers (:func:`select_tracks`), is ``predict``'s
+    ``tracks`` argument.
+    """
+    df = table.to_pandas() if hasattr(table, "to_pandas") else table
+    missing = [c for c in ("frame", "agent", *_TRACK_COLUMNS) if c not in df.columns]
+    if missing:
+        raise ValueError(f"tracks_by_frame: the tracks table lacks {', '.join(missing)}")
+    frame = df["frame"].to_numpy(np.int64)
+    agent = df["agent"].to_numpy(np.int64)
+    n = int(frame.max()) + 1 if len(frame) else 0
+    keep = (agent >= 1) & (agent <= n_agents) & (frame >= 0)
+    out = {}
+    for c in _TRACK_COLUMNS:
+        arr = np.full((n, n_agents), np.nan)
+        arr[frame[keep], agent[keep] - 1] = df[c].to_numpy(np.float64)[keep]
+        out[c] = arr
+    return out
+
+
+def select_tracks(
+    tracks: dict[str, np.ndarray] | None, frames: np.ndarray
+) -> dict[str, np.ndarray] | None:
+    """The rows of :func:`tracks_by_frame` arrays for a batch's frame numbers (NaN past the end)."""
+    if tracks is None:
+        return None
+    frames = np.asarray(frames, dtype=np.int64)
+    out = {}
+    for c, arr in tracks.items():
+        inside = (frames >= 0) & (frames < len(arr))
+        rows = np.full((len(frames), arr.shape[1]), np.nan)
+        rows[inside] = arr[frames[inside]]
+        out[c] = rows
+    return out

@@ -1,4 +1,10 @@
-"""The discovery stage function: build the training pairs, train (or resume), write artifacts."""
+"""The discovery stage function: build the training pairs, train (or resume), write artifacts.
+
+Under ``torchrun`` every rank runs this function: each builds the same training pairs (in a
+cache folder of its own), trains its share of every global batch (see
+:mod:`stages.discover.train`), and rank 0 alone writes ``model.pt``, the history, the config and
+the pictures, and records them for the manifest.
+"""
 
 from __future__ import annotations
 
@@ -19,7 +25,7 @@ from pipeline.store import (
 )
 from stages.discover import weight_files
 from stages.discover.data import VideoSource, build_training_data
-from stages.discover.train import json_config, model_file, train
+from stages.discover.train import json_config, local_batch_size, model_file, train
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +36,8 @@ def data_fingerprint(sources: list[VideoSource], n_agents: int) -> str:
     for s in sources:
         st = s.video.stat()
         parts.append([s.video_id, str(s.video), st.st_size, st.st_mtime_ns, hash_file(s.masks)])
+        if s.tracks is not None:
+            parts[-1].append(hash_file(s.tracks))
     return hash_text(canonical_json([parts, n_agents]))
 
 
@@ -41,6 +49,9 @@ def run(ctx: StageContext) -> None:
         cfg = dataclasses.replace(cfg, weights=str(files.pop(0)))
     if cfg.vgg_weights:
         cfg = dataclasses.replace(cfg, vgg_weights=str(files.pop(0)))
+    if ctx.dist.enabled:
+        # Fail before the (slow) preprocessing when the global batch cannot be split.
+        local_batch_size(cfg.batch_size, ctx.dist.world_size)
     if not ctx.videos:
         raise ValueError(
             f"{ctx.project.path}: discover: the project has no videos with split: train"
@@ -50,14 +61,19 @@ def run(ctx: StageContext) -> None:
         masks = ctx.upstream_path("segment", "masks", v.id)
         if not masks.is_file():
             raise ArtifactError(f"{masks}: masks of train video {v.id!r} are missing (run segment)")
-        sources.append(VideoSource(v.id, v.path, masks))
-    cache_dir = ctx.out_dir / "cache"
+        tracks = ctx.upstream_path("segment", "tracks", v.id) if cfg.align == "heading" else None
+        sources.append(VideoSource(v.id, v.path, masks, tracks))
+    # Each rank memory-maps its own copy of an oversized cache: one rank must never truncate
+    # or delete a file that another has mapped.
+    cache_dir = ctx.out_dir / ("cache" if ctx.is_main else f"cache.rank{ctx.dist.rank}")
     try:
         data = build_training_data(sources, cfg, ctx.project.agents, cache_dir=cache_dir)
         data.fingerprint = data_fingerprint(sources, ctx.project.agents)
         result = train(data, cfg, ctx.out_dir, ctx.device)
     finally:
         shutil.rmtree(cache_dir, ignore_errors=True)
+    if not ctx.is_main:
+        return
 
     model_path = ctx.path("model")
     with atomic_path(model_path) as tmp:

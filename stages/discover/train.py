@@ -9,6 +9,19 @@ Checkpoints (``<out_dir>/checkpoints/last.pt``) hold only tensors and plain cont
 with ``torch.load(..., weights_only=True)``. One is resumed only when its key (the config less
 :data:`stages.discover.NON_MATH_FIELDS`, and less ``epochs`` under a constant learning rate, plus
 the data fingerprint) matches.
+
+Several processes (``torchrun --nproc_per_node G -m pipeline run PROJECT.yaml --stage discover``,
+keyed on ``RANK``, ``LOCAL_RANK`` and ``WORLD_SIZE``): every rank builds the same model from the
+same seed, converts its BatchNorm layers to synchronised ones (:func:`sync_batchnorm`: the batch
+statistics are those of the global batch, as in one process) and is wrapped in
+DistributedDataParallel. The global batch is ``batch_size`` whatever G is: every step takes the
+same ``batch_size`` positions of the epoch's pair order as a single process would, and rank r
+trains on its r-th contiguous share of ``batch_size / G`` of them (:class:`RankSampler`), with
+the augmentation of each position unchanged. The logged losses are the means over ranks (the
+global batch's loss). Rank 0 alone writes checkpoints, pictures and the history; every rank
+waits for a checkpoint to be on disk before going on, and on resume every rank loads the same
+checkpoint. Every rank keeps the same torch random state (dropout masks repeat across ranks),
+so the one state that rank 0 checkpoints resumes every rank exactly.
 """
 
 from __future__ import annotations
@@ -26,11 +39,19 @@ import numpy as np
 import pandas as pd
 import torch
 import torch.nn.functional as F
+from torch import nn
 
+from pipeline.distributed import barrier, dist_info, init_process_group
 from pipeline.progress import progress
 from pipeline.store import atomic_path, canonical_json, hash_text
 from stages.discover import NON_MATH_FIELDS, DiscoverConfig
-from stages.discover.data import EpochSampler, PairDataset, TrainingData, agent_masks, epoch_order
+from stages.discover.data import (
+    EpochSampler,
+    PairDataset,
+    TrainingData,
+    agent_masks,
+    epoch_order,
+)
 from stages.discover.losses import (
     VGGPerceptual,
     cs_target,
@@ -107,6 +128,127 @@ def amp_dtype(precision: str, device: str) -> torch.dtype | None:
     return {"bf16": torch.bfloat16, "fp16": torch.float16}[precision]
 
 
+def local_batch_size(batch_size: int, world_size: int) -> int:
+    """Pairs per rank and step when ``world_size`` ranks share a global batch of ``batch_size``.
+
+    Raises ``ValueError`` when the global batch does not split evenly.
+    """
+    if batch_size % world_size:
+        raise ValueError(
+            f"stages.discover.batch_size: {batch_size} does not split over WORLD_SIZE={world_size} "
+            f"processes; the global batch must be a multiple of the number of processes "
+            f"(e.g. {world_size * max(1, batch_size // world_size)})"
+        )
+    return batch_size // world_size
+
+
+class RankSampler(EpochSampler):
+    """:class:`EpochSampler` keys of one rank: its share of every global batch.
+
+    Step s of the epoch takes positions ``s * batch .. s * batch + batch - 1`` of the epoch's
+    order, as in one process; rank r gets the r-th contiguous ``batch / world`` of them.
+    """
+
+    def __init__(
+        self, order: np.ndarray, epoch: int, start_step: int, batch: int, rank: int, world: int
+    ):
+        super().__init__(order, epoch, start_step * batch)
+        self.batch, self.local = batch, batch // world
+        self.offset = rank * self.local
+
+    def __iter__(self):
+        for base in range(self.start, len(self.order), self.batch):
+            for pos in range(base + self.offset, base + self.offset + self.local):
+                yield (self.epoch, pos, int(self.order[pos]))
+
+    def __len__(self) -> int:
+        return (len(self.order) - self.start) // self.batch * self.local
+
+
+class _AllReduceSum(torch.autograd.Function):
+    """Sum over ranks whose gradient is the sum of every rank's upstream gradient."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        import torch.distributed as dist
+
+        out = x.clone()
+        dist.all_reduce(out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        import torch.distributed as dist
+
+        grad = grad.contiguous().clone()
+        dist.all_reduce(grad)
+        return grad
+
+
+class GlobalBatchNorm2d(nn.BatchNorm2d):
+    """BatchNorm2d whose training statistics are those of the global batch over all ranks.
+
+    ``torch.nn.SyncBatchNorm`` does this on GPUs only; this version runs on any device and
+    backend (gloo on CPUs). The statistics are exact two-pass ones (mean, then the mean squared
+    deviation from it), summed over ranks by a differentiable all-reduce, so the gradients flow
+    through the other ranks' share of the statistics as well.
+    Outside training, or without a process group, it is a plain BatchNorm2d.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        import torch.distributed as dist
+
+        if not (self.training and dist.is_available() and dist.is_initialized()):
+            return super().forward(x)
+        all_reduce = _AllReduceSum.apply
+        c = x.shape[1]
+        count = x.new_tensor([x.numel() // c])
+        total = all_reduce(torch.cat([x.sum((0, 2, 3)), count]))
+        n = total[c]
+        mean = total[:c] / n
+        centred = x - mean.view(1, c, 1, 1)
+        var = all_reduce(centred.pow(2).sum((0, 2, 3))) / n
+        if self.track_running_stats and self.running_mean is not None:
+            with torch.no_grad():
+                self.num_batches_tracked.add_(1)
+                f = (
+                    1.0 / float(self.num_batches_tracked)
+                    if self.momentum is None
+                    else self.momentum
+                )
+                unbiased = var * n / (n - 1).clamp(min=1)
+                self.running_mean.mul_(1 - f).add_(mean.detach(), alpha=f)
+                self.running_var.mul_(1 - f).add_(unbiased.detach(), alpha=f)
+        y = centred * torch.rsqrt(var + self.eps).view(1, c, 1, 1)
+        if self.affine:
+            y = y * self.weight.view(1, c, 1, 1) + self.bias.view(1, c, 1, 1)
+        return y
+
+
+def sync_batchnorm(module: nn.Module, device: str) -> nn.Module:
+    """Replace every BatchNorm2d by a synchronised one (weights and running statistics kept).
+
+    ``torch.nn.SyncBatchNorm`` on CUDA, :class:`GlobalBatchNorm2d` elsewhere. The state-dict
+    keys do not change, so checkpoints and ``model.pt`` load into a plain model.
+    """
+    if device == "cuda":
+        return nn.SyncBatchNorm.convert_sync_batchnorm(module)
+    if type(module) is nn.BatchNorm2d:
+        new = GlobalBatchNorm2d(
+            module.num_features,
+            module.eps,
+            module.momentum,
+            module.affine,
+            module.track_running_stats,
+        )
+        new.load_state_dict(module.state_dict())
+        new.train(module.training)
+        return new
+    for name, child in module.named_children():
+        module.add_module(name, sync_batchnorm(child, device))
+    return module
+
+
 def learning_rate(cfg: DiscoverConfig, step: int, total: int) -> float:
     """Learning rate of (0-based) ``step``."""
     lr = cfg.lr
@@ -171,7 +313,13 @@ def compute_losses(
     step: int,
     vgg: VGGPerceptual | None,
 ) -> dict[str, torch.Tensor]:
-    """All loss terms of one step (``loss`` is their weighted sum)."""
+    """All loss terms of one step (``loss`` is their weighted sum).
+
+    ``model`` may be wrapped in DistributedDataParallel: the pair goes through the wrapper (so
+    its gradients are reduced over ranks), the rotated copies through the module itself, in
+    the same autograd graph.
+    """
+    net = model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
     recon, kp_t, kp_u = model(batch.img_t, batch.img_u, batch.masks_t, batch.masks_u)
     rec = reconstruction_loss(
         recon, batch.target, batch.region, vgg, cfg.grad_weight, cfg.change_weight
@@ -179,24 +327,58 @@ def compute_losses(
     zero = rec.new_zeros(())
     sep, eq = zero, zero
     if epoch >= cfg.curriculum_epoch:
+        # Each keypoint term is a mean over the present agents: (value, count) pairs.
+        seps: list[tuple[torch.Tensor, torch.Tensor]] = []
+        eqs: list[tuple[torch.Tensor, torch.Tensor]] = []
         if cfg.separation_weight:
             sigma = cfg.separation_sigma
-            sep = 0.5 * (
-                separation_loss(kp_t.mu, kp_t.present, sigma)
-                + separation_loss(kp_u.mu, kp_u.present, sigma)
-            )
+            seps = [
+                (separation_loss(kp.mu, kp.present, sigma), kp.present.sum()) for kp in (kp_t, kp_u)
+            ]
         if cfg.equivariance_weight:
             ks = np.random.default_rng([cfg.seed, step, 0x0707]).choice(
                 [1, 2, 3], size=cfg.equivariance_rotations, replace=False
             )
-            terms = []
             for k in ks.tolist():
                 masks = None if batch.masks_t is None else rotate_images(batch.masks_t, k)
-                _, kp_r = model.keypoints(rotate_images(batch.img_t, k), masks)
-                terms.append(equivariance_loss(kp_r.mu, kp_t.mu, k, kp_r.present, kp_t.present))
-            eq = torch.stack(terms).mean()
+                _, kp_r = net.keypoints(rotate_images(batch.img_t, k), masks)
+                eqs.append(
+                    (
+                        equivariance_loss(kp_r.mu, kp_t.mu, k, kp_r.present, kp_t.present),
+                        (kp_r.present & kp_t.present).sum(),
+                    )
+                )
+        shares = _rank_shares([c for _, c in seps + eqs])
+        if shares is not None:
+            seps = [(v * w, c) for (v, c), w in zip(seps, shares[: len(seps)], strict=True)]
+            eqs = [(v * w, c) for (v, c), w in zip(eqs, shares[len(seps) :], strict=True)]
+        if seps:
+            sep = 0.5 * (seps[0][0] + seps[1][0])
+        if eqs:
+            eq = torch.stack([v for v, _ in eqs]).mean()
     loss = rec + cfg.separation_weight * sep + cfg.equivariance_weight * eq
     return {"loss": loss, "reconstruction": rec, "separation": sep, "equivariance": eq}
+
+
+def _rank_shares(counts: list[torch.Tensor]) -> list[torch.Tensor] | None:
+    """Weights that turn this rank's means over present agents into shares of global means.
+
+    A rank's mean over its ``c`` present agents, times ``G c / C`` (``C`` present agents over
+    all G ranks), averaged over the ranks as DistributedDataParallel averages gradients, is
+    the mean over all ``C``: the objective of one process with the whole batch, even when the
+    ranks see different numbers of agents. ``None`` in a single process.
+    """
+    import torch.distributed as dist
+
+    if not counts or not (dist.is_available() and dist.is_initialized()):
+        return None
+    world = dist.get_world_size()
+    if world == 1:
+        return None
+    local = torch.stack([c.float() for c in counts])
+    total = local.clone()
+    dist.all_reduce(total)
+    return list(world * local / total.clamp(min=1.0))
 
 
 def build_model(mcfg: dict[str, Any], device: str) -> BKinD:
@@ -262,12 +444,22 @@ def train(
         ``cpu`` or ``cuda``.
     on_step
         Called after every optimiser step with (step, losses); an exception raised there stops
-        training (the last checkpoint stays, and the next call resumes from it).
+        training (the last checkpoint stays, and the next call resumes from it). Under torchrun
+        it is called on every rank with the same (global) losses, and must behave the same on
+        every rank.
     plots
-        Write ``loss.png`` and ``overlays/epoch_NNN.png`` after every epoch.
+        Write ``loss.png`` and ``overlays/epoch_NNN.png`` after every epoch (rank 0 only).
+
+    Under torchrun (``WORLD_SIZE`` > 1) every rank calls this function; see the module
+    docstring. Only rank 0 writes into ``out_dir``.
     """
     from stages.discover import plots as plotting
 
+    world = dist_info()
+    local_batch = local_batch_size(cfg.batch_size, world.world_size)
+    if world.enabled:
+        init_process_group(device)
+    main = world.is_main
     recon_kind, vgg_path = resolve_recon_loss(cfg.recon_loss, cfg.vgg_weights)
     mcfg = model_config(cfg, data, recon_kind)
     n_pairs = len(data.pairs)
@@ -277,8 +469,10 @@ def train(
     ckpt_path = out_dir / "checkpoints" / "last.pt"
 
     torch.manual_seed(cfg.seed)
-    model = build_model(mcfg, device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    net = build_model(mcfg, device)
+    if world.enabled:
+        net = sync_batchnorm(net, device)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     dtype = amp_dtype(cfg.precision, device)
     scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)
     vgg = VGGPerceptual(vgg_path).to(device) if vgg_path is not None else None
@@ -287,7 +481,7 @@ def train(
     if ckpt_path.is_file():
         ck = load_checkpoint(ckpt_path)
         if ck.get("format") == CHECKPOINT_FORMAT and ck.get("key") == key:
-            model.load_state_dict(ck["model"])
+            net.load_state_dict(ck["model"])
             opt.load_state_dict(ck["optimizer"])
             if ck.get("scaler"):
                 scaler.load_state_dict(ck["scaler"])
@@ -297,24 +491,34 @@ def train(
             log.info("resuming from %s at step %d of %d", ckpt_path, step, total)
         else:
             log.info("ignoring checkpoint %s: written for other settings or data", ckpt_path)
-
-    def checkpoint() -> None:
-        save_checkpoint(
-            ckpt_path,
-            {
-                "format": CHECKPOINT_FORMAT,
-                "key": key,
-                "model": model.state_dict(),
-                "optimizer": opt.state_dict(),
-                "scaler": scaler.state_dict() if scaler.is_enabled() else {},
-                "rng": _rng_state(device),
-                "step": step,
-                "elapsed": elapsed,
-                "history": _history_tensors(rows),
-                "config": mcfg,
-            },
+    model: nn.Module = net
+    if world.enabled:
+        # Every rank has loaded the same state (DDP also broadcasts rank 0's parameters).
+        model = nn.parallel.DistributedDataParallel(
+            net, device_ids=[world.local_rank] if device == "cuda" else None
         )
 
+    def checkpoint() -> None:
+        if main:
+            save_checkpoint(
+                ckpt_path,
+                {
+                    "format": CHECKPOINT_FORMAT,
+                    "key": key,
+                    "model": net.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "scaler": scaler.state_dict() if scaler.is_enabled() else {},
+                    "rng": _rng_state(device),
+                    "step": step,
+                    "elapsed": elapsed,
+                    "history": _history_tensors(rows),
+                    "config": mcfg,
+                },
+            )
+        # No rank goes on (and possibly stops) before the checkpoint of this step is on disk.
+        barrier()
+
+    plots = plots and main
     if step == 0 and plots:  # a fresh run: pictures of an earlier run would be misleading
         for old in [out_dir / "loss.png", *(out_dir / "overlays").glob("epoch_*.png")]:
             old.unlink(missing_ok=True)
@@ -324,10 +528,15 @@ def train(
     while step < total:
         epoch, start = divmod(step, spe)
         order = epoch_order(n_pairs, spe * cfg.batch_size, cfg.seed, epoch)
+        sampler = (
+            RankSampler(order, epoch, start, cfg.batch_size, world.rank, world.world_size)
+            if world.enabled
+            else EpochSampler(order, epoch, start * cfg.batch_size)
+        )
         loader = torch.utils.data.DataLoader(
             dataset,
-            batch_size=cfg.batch_size,
-            sampler=EpochSampler(order, epoch, start * cfg.batch_size),
+            batch_size=local_batch,
+            sampler=sampler,
             num_workers=cfg.workers,
             pin_memory=device == "cuda",
             # A private generator: creating the iterator must not draw from the global one.
@@ -342,9 +551,11 @@ def train(
                 device_type="cuda", dtype=dtype or torch.float32, enabled=dtype is not None
             ):
                 terms = compute_losses(model, batch, cfg, epoch, step, vgg)
-            if not torch.isfinite(terms["loss"]):
+            values = _global_values(terms, world.world_size)
+            # Every rank sees the same global loss, so all of them stop together.
+            if not math.isfinite(values["loss"]):
                 raise FloatingPointError(
-                    f"discover: loss is {terms['loss'].item()} at step {step + 1} (epoch {epoch + 1}); "
+                    f"discover: loss is {values['loss']} at step {step + 1} (epoch {epoch + 1}); "
                     "lower lr or use precision: fp32"
                 )
             opt.zero_grad(set_to_none=True)
@@ -355,7 +566,6 @@ def train(
             if device == "cuda":
                 torch.cuda.synchronize()
             elapsed += time.perf_counter() - t0
-            values = {k: float(v.detach()) for k, v in terms.items()}
             rows.append(
                 {
                     "step": step,
@@ -373,7 +583,7 @@ def train(
                 plotting.loss_curve(hist, out_dir / "loss.png")
                 overlays.append(
                     plotting.training_overlay(
-                        model,
+                        net,
                         data,
                         cfg,
                         device,
@@ -396,13 +606,27 @@ def train(
         "samples": int(len(data.images)),
         "recon_loss": recon_kind,
         "device": device,
+        "processes": world.world_size,
+        "batch_per_process": local_batch,
         "precision": str(dtype).replace("torch.", "") if dtype else "fp32",
         "train_seconds": round(elapsed, 2),
         "crop_size": data.crop_size,
         "final_loss": float(history["loss"].iloc[-1]),
     }
-    model.eval()
-    return TrainResult(model, mcfg, history, info, overlays)
+    net.eval()
+    return TrainResult(net, mcfg, history, info, overlays)
+
+
+def _global_values(terms: dict[str, torch.Tensor], world_size: int) -> dict[str, float]:
+    """The loss terms of the global batch: this rank's, averaged over ranks."""
+    names = list(terms)
+    local = torch.stack([terms[k].detach().float() for k in names])
+    if world_size > 1:
+        import torch.distributed as dist
+
+        dist.all_reduce(local)
+        local = local / world_size
+    return dict(zip(names, local.tolist(), strict=True))
 
 
 def model_file(result: TrainResult) -> dict[str, Any]:

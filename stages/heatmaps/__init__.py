@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import pyarrow as pa
 
@@ -66,13 +67,32 @@ class HeatmapsConfig:
     ----------
     batch_size
         Frames per forward pass. Memory use is bounded by this, not by the video's length.
+    prefetch
+        Batches decoded ahead by a background thread (video frames and label maps), so decoding
+        overlaps the model; 0 decodes in the main thread between forward passes. The table is
+        the same either way.
+    precision
+        ``auto``: bf16 autocast on a GPU that supports it, fp32 otherwise (always fp32 on a
+        CPU); ``fp32``; ``bf16`` (on a GPU; a CPU runs fp32). The soft-argmax, confidence and
+        covariance are always computed in fp32; only the network runs in bf16.
+    channels_last
+        Use the channels_last memory format on CUDA (faster convolutions on tensor cores).
+    compile
+        Compile the keypoint network with ``torch.compile`` (pays a compile time once per run
+        and input shape; worth it on long videos on a GPU).
     """
 
     batch_size: int = 16
+    prefetch: int = 2
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    channels_last: bool = True
+    compile: bool = False
 
     def validate(self) -> None:
         if self.batch_size < 1:
             raise ValueError(f"batch_size: must be >= 1, got {self.batch_size}")
+        if self.prefetch < 0:
+            raise ValueError(f"prefetch: must be >= 0, got {self.prefetch}")
 
 
 def _inputs(project: Project, video: VideoSpec) -> list[Path]:

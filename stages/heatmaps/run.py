@@ -4,15 +4,26 @@ Frames (:func:`pipeline.video.iter_frames`) and label maps (:func:`pipeline.mask
 are read one at a time and grouped into batches of ``batch_size``; each batch's rows are
 written as one Parquet row group. Nothing grows with the video's length, so memory stays
 bounded (see ``benchmarks/heatmaps_throughput.py``).
+
+The fast path (all of it also correct on a CPU): a background thread decodes up to
+``prefetch`` batches ahead (:func:`prefetched`; OpenCV's video and PNG decoders release the
+GIL, so decoding runs in parallel with the model, and no frame is copied between processes);
+on CUDA the network runs under bf16 autocast (``precision``) in the channels_last layout, and
+optionally compiled (``compile``). The stage records its frames per second and how long it
+waited for decoded input (``input_wait_seconds``: near 0 means decoding keeps up).
 """
 
 from __future__ import annotations
 
 import logging
+import queue
+import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
+from contextlib import closing
 from itertools import islice
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 import pyarrow as pa
@@ -22,9 +33,11 @@ from pipeline.progress import progress
 from pipeline.stage import StageContext
 from pipeline.store import ArtifactError
 from pipeline.video import iter_frames, probe
-from stages.heatmaps import FLAG_ABSENT, FLAG_MASK_TOO_SMALL
+from stages.heatmaps import FLAG_ABSENT, FLAG_MASK_TOO_SMALL, HeatmapsConfig
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 VALUE_COLUMNS = ("x", "y", "confidence", "var_x", "var_y", "cov_xy")
 
@@ -73,6 +86,98 @@ def paired_batches(
         )
 
 
+class _Failure:
+    """An exception raised in the decode thread, carried to the consumer."""
+
+    def __init__(self, exc: BaseException):
+        self.exc = exc
+
+
+_DONE = object()
+
+
+def prefetched(items: Iterable[T], depth: int) -> Iterator[T]:
+    """The items of ``items``, produced up to ``depth`` ahead by a background thread.
+
+    The order is kept; an exception raised while producing is raised here, at the item where
+    it happened. When the consumer stops early (``break``, an error, or closing this
+    generator), the thread stops too. ``depth`` 0 iterates in the calling thread.
+    """
+    if depth <= 0:
+        yield from items
+        return
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def put(item: Any) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        it = iter(items)
+        try:
+            for item in it:
+                if not put(item):
+                    return
+        except BaseException as exc:  # anything, or the consumer would wait forever
+            put(_Failure(exc))
+            return
+        finally:
+            close = getattr(it, "close", None)
+            if close is not None:
+                close()
+        put(_DONE)
+
+    worker = threading.Thread(target=produce, name="heatmaps-decode", daemon=True)
+    worker.start()
+    try:
+        while True:
+            item = q.get()
+            if item is _DONE:
+                return
+            if isinstance(item, _Failure):
+                raise item.exc
+            yield item
+    finally:
+        stop.set()
+        worker.join()
+
+
+def autocast_dtype(precision: str, device: str):
+    """The autocast dtype of ``precision`` on ``device`` (``None``: fp32)."""
+    import torch
+
+    if device != "cuda" or precision == "fp32":
+        return None
+    if torch.cuda.is_bf16_supported():
+        return torch.bfloat16
+    if precision == "bf16":
+        raise ValueError(
+            f"stages.heatmaps.precision: bf16, but {torch.cuda.get_device_name()} does not "
+            "support bf16; use precision: fp32 (or auto)"
+        )
+    return None
+
+
+def prepare_model(model, device: str, cfg: HeatmapsConfig):
+    """The eval-mode model in the layout (and, if asked, compiled) for the fast path."""
+    import torch
+
+    model.eval()
+    if device == "cuda" and cfg.channels_last:
+        # The input is channels_last already: a (B, H, W, 3) array permuted to (B, 3, H, W).
+        model = model.to(memory_format=torch.channels_last)
+    if cfg.compile:
+        # predict() calls model.keypoints, not forward: compile that method.
+        model.keypoints = torch.compile(model.keypoints)
+    return model
+
+
 def rows_table(
     video_id: str,
     frames: np.ndarray,
@@ -112,26 +217,46 @@ def run(ctx: StageContext) -> None:
     """Predict keypoints for every frame of ``ctx.video`` and write the heatmaps table."""
     import torch
 
-    from stages.discover.inference import load_model, predict
+    from stages.discover.inference import load_model, predict, select_tracks, tracks_by_frame
 
     video = ctx.video
     n_agents = ctx.project.agents
+    cfg: HeatmapsConfig = ctx.config
+    dtype = autocast_dtype(cfg.precision, ctx.device)
     model, model_config = load_model(ctx.upstream_path("discover", "model"), ctx.device)
-    model.eval()
+    model = prepare_model(model, ctx.device, cfg)
     info = probe(video.path, video.fps)
-    batches = paired_batches(
-        video.path, ctx.upstream_path("segment", "masks"), ctx.config.batch_size
+    tracks = None
+    if model_config.get("input") == "crop" and model_config.get("align") == "heading":
+        # The heading's sign comes from the motion over the whole track, not one label map.
+        tracks = tracks_by_frame(ctx.read_table("segment", "tracks"), n_agents)
+    batches = prefetched(
+        paired_batches(video.path, ctx.upstream_path("segment", "masks"), cfg.batch_size),
+        cfg.prefetch,
     )
-    n_batches = -(-info.n_frames // ctx.config.batch_size) if info.n_frames > 0 else None
+    n_batches = -(-info.n_frames // cfg.batch_size) if info.n_frames > 0 else None
     t0 = time.perf_counter()
     n_frames = 0
     absent = 0
     too_small = 0
-    with ctx.table_writer("") as writer, torch.inference_mode():
-        for frames, images, labels in progress(
-            batches, desc=f"heatmaps {video.id}", total=n_batches
-        ):
-            pred = predict(model, model_config, images, labels, n_agents)
+    wait = 0.0
+    with (
+        closing(batches),  # an error here stops the decode thread at once
+        ctx.table_writer("") as writer,
+        torch.inference_mode(),
+        torch.autocast(device_type="cuda", dtype=dtype, enabled=dtype is not None),
+    ):
+        it = iter(progress(batches, desc=f"heatmaps {video.id}", total=n_batches))
+        while True:
+            t_wait = time.perf_counter()
+            batch = next(it, None)
+            wait += time.perf_counter() - t_wait
+            if batch is None:
+                break
+            frames, images, labels = batch
+            pred = predict(
+                model, model_config, images, labels, n_agents, tracks=select_tracks(tracks, frames)
+            )
             in_mask = None
             if np.all(np.asarray(pred["agents"]) > 0):
                 in_mask = np.stack([(labels == a).any(axis=(1, 2)) for a in pred["agents"]], 1)
@@ -146,6 +271,11 @@ def run(ctx: StageContext) -> None:
             "device": ctx.device,
             "seconds": round(seconds, 3),
             "frames_per_second": round(n_frames / seconds, 2) if seconds > 0 else None,
+            "input_wait_seconds": round(wait, 3),
+            "prefetch": cfg.prefetch,
+            "precision": str(dtype).replace("torch.", "") if dtype else "fp32",
+            "channels_last": ctx.device == "cuda" and cfg.channels_last,
+            "compiled": cfg.compile,
             "absent_agent_frames": absent,
             "mask_too_small_agent_frames": too_small,
         }
@@ -159,11 +289,14 @@ def run(ctx: StageContext) -> None:
             model_config.get("image_size"),
         )
     log.info(
-        "%s: %d frames in %.1f s (%.1f frames/s on %s); %d agent-frames without a mask",
+        "%s: %d frames in %.1f s (%.1f frames/s on %s, %s; %.1f s waiting for decoded input); "
+        "%d agent-frames without a mask",
         video.id,
         n_frames,
         seconds,
         n_frames / max(seconds, 1e-9),
         ctx.device,
+        ctx.info["precision"],
+        wait,
         absent,
     )

@@ -12,13 +12,18 @@ Outputs per video (see :data:`TRACKS_SCHEMA` and :data:`pipeline.masks.MASKS_SCH
     One row per frame, a lossless PNG label map (0 background, n = agent slot n).
 ``<video>.tracks.parquet``
     One row per frame and agent slot 1..N, including frames in which the agent was not
-    found: such a row has ``area = 0``, bounding box ``-1``, NaN centroid and ellipse,
+    found: such a row has ``area = 0``, bounding box ``-1``, NaN centroid, ellipse and heading,
     ``score = 0`` and the :data:`ABSENT` flag (and that slot is missing from the label map).
     The bounding box is ``x0 <= x < x1``, ``y0 <= y < y1`` (``mask[y0:y1, x0:x1]``); the
     centroid is in pixels of the original frame; ``angle`` is the orientation of the major
     axis of the moment ellipse in radians, in (-pi/2, pi/2], measured from the +x axis
     towards +y (image rows go down); ``major`` and ``minor`` are full axis lengths
-    (4 sqrt(eigenvalue) of the pixel covariance, as in regionprops). ``score`` is
+    (4 sqrt(eigenvalue) of the pixel covariance, as in regionprops). ``heading`` is the
+    direction the animal faces, in radians in [-pi, pi), from +x towards +y like ``angle``:
+    ``angle`` or ``angle + pi``, the sign resolved from the *motion* (the axis is unwrapped over
+    each run of frames where the agent is present, and each run takes the sign that most of its
+    faster frames move along; see :mod:`stages.segment.heading`), so an animal walking
+    backwards for a whole run is given the opposite heading. ``score`` is
     ``exp(-cost)`` of the identity assignment for ``method: background`` (1 = the detection
     continues the agent perfectly) and the source's score for imports (1.0 when it has none).
 
@@ -81,6 +86,7 @@ TRACKS_SCHEMA = pa.schema(
         ("angle", pa.float32()),
         ("major", pa.float32()),
         ("minor", pa.float32()),
+        ("heading", pa.float32()),
         ("score", pa.float32()),
         ("flags", pa.int32()),
     ]

@@ -54,6 +54,7 @@ from pipeline.progress import progress
 from pipeline.video import probe
 from stages.segment import OVERLAP
 from stages.segment.background import SegmentError
+from stages.segment.heading import heading_lag
 from stages.segment.measure import TrackRows, measure_label_map
 
 log = logging.getLogger(__name__)
@@ -600,6 +601,7 @@ def import_masks(
     n_agents: int,
     config,
     masks_writer,
+    fps: float | None = None,
 ) -> dict:
     """Import a video's masks, map ids to stable slots, write masks; return info + tracks.
 
@@ -619,8 +621,11 @@ def import_masks(
         The stage's :class:`stages.segment.SegmentConfig`.
     masks_writer
         Makes the masks artifact's :class:`pipeline.store.TableWriter`.
+    fps
+        The project's frame rate for the video (``None``: the container's); sets the time
+        window of the motion that resolves the heading.
     """
-    info = probe(video_path)
+    info = probe(video_path, fps)
     src = open_source(method, Path(source), info.n_frames, info.height, info.width, config)
     tracklets: dict[int, Tracklet] = {}
     for fm in progress(src.frames(), desc=f"scan {video_id}", total=src.n):
@@ -642,7 +647,7 @@ def import_masks(
     slot_of = assign_slots(chains, n_agents)
     known = np.array(sorted(slot_of), np.int64)
     slots = np.array([slot_of[k] for k in known], np.int64)
-    rows = TrackRows(video_id)
+    rows = TrackRows(video_id, heading_lag(info.fps))
     frames_seen = 0
     with masks_writer() as writer:
         batch_f, batch_png, batch_hw = [], [], []

@@ -11,6 +11,7 @@ import pyarrow as pa
 from scipy import ndimage
 
 from stages.segment import ABSENT, TRACKS_SCHEMA
+from stages.segment.heading import resolve_heading
 
 
 @dataclass
@@ -79,12 +80,18 @@ def measure_label_map(labels: np.ndarray, n_agents: int) -> dict[int, Shape]:
 
 
 class TrackRows:
-    """Accumulates tracks rows column by column and emits Arrow tables."""
+    """Accumulates tracks rows column by column and emits Arrow tables.
 
-    _COLUMNS = [f.name for f in TRACKS_SCHEMA]
+    The ``heading`` column is derived when the table is made, from each agent's whole track
+    (:func:`stages.segment.heading.resolve_heading`, centroid differences over
+    ``heading_lag`` frames each side).
+    """
 
-    def __init__(self, video_id: str):
+    _COLUMNS = [f.name for f in TRACKS_SCHEMA if f.name != "heading"]
+
+    def __init__(self, video_id: str, heading_lag: int = 1):
         self.video_id = video_id
+        self.heading_lag = heading_lag
         self._cols: dict[str, list] = {c: [] for c in self._COLUMNS if c != "video_id"}
 
     def __len__(self) -> int:
@@ -107,6 +114,28 @@ class TrackRows:
         """The rows so far as a table of :data:`TRACKS_SCHEMA`."""
         arrays = [pa.array([self.video_id] * len(self), pa.string())]
         for f in TRACKS_SCHEMA:
-            if f.name != "video_id":
+            if f.name == "heading":
+                arrays.append(pa.array(self._headings(), f.type))
+            elif f.name != "video_id":
                 arrays.append(pa.array(self._cols[f.name], f.type))
         return pa.Table.from_arrays(arrays, schema=TRACKS_SCHEMA)
+
+    def _headings(self) -> np.ndarray:
+        c = self._cols
+        frame, agent = np.asarray(c["frame"], np.int64), np.asarray(c["agent"], np.int64)
+        cx, cy = np.asarray(c["cx"], np.float64), np.asarray(c["cy"], np.float64)
+        angle = np.asarray(c["angle"], np.float64)
+        present = (np.asarray(c["flags"], np.int64) & ABSENT) == 0
+        out = np.full(len(frame), np.nan, np.float32)
+        for a in np.unique(agent):
+            rows = np.flatnonzero(agent == a)
+            rows = rows[np.argsort(frame[rows], kind="stable")]
+            out[rows] = resolve_heading(
+                cx[rows],
+                cy[rows],
+                angle[rows],
+                present[rows],
+                frames=frame[rows],
+                lag=self.heading_lag,
+            )
+        return out

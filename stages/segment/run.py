@@ -22,6 +22,7 @@ from pipeline.stage import StageContext
 from pipeline.video import iter_frames, prefetch, probe
 from stages.segment import RELINKED, SegmentConfig
 from stages.segment.background import SegmentError, fit_background
+from stages.segment.heading import heading_lag
 from stages.segment.measure import ABSENT_SHAPE, TrackRows, measure
 from stages.segment.tracking import Tracker, relink
 
@@ -43,6 +44,7 @@ def run(ctx: StageContext) -> None:
             masks_writer=lambda: ctx.table_writer("masks"),
             work_dir=ctx.out_dir,
             roi_mask=config.roi_mask_path(ctx.project),
+            fps=ctx.video.fps,
         )
     else:
         from stages.segment.importers import import_masks
@@ -55,6 +57,7 @@ def run(ctx: StageContext) -> None:
             ctx.project.agents,
             config,
             masks_writer=lambda: ctx.table_writer("masks"),
+            fps=ctx.video.fps,
         )
     ctx.write_table("tracks", info.pop("tracks"))
     info["seconds"] = round(time.perf_counter() - t0, 3)
@@ -134,6 +137,7 @@ def segment_video(
     work_dir: Path,
     roi_mask: Path | None = None,
     stop: int | None = None,
+    fps: float | None = None,
 ) -> dict:
     """Segment and track a video with the background method.
 
@@ -156,6 +160,9 @@ def segment_video(
         Resolved ``roi_mask`` image path.
     stop
         Segment only frames ``0 <= i < stop`` (benchmarks; the stage does whole videos).
+    fps
+        The project's frame rate for the video (``None``: the container's); sets the time
+        window of the motion that resolves the heading.
 
     Returns
     -------
@@ -191,7 +198,8 @@ def segment_video(
         max_missing=config.max_missing,
         split=config.split,
     )
-    n_hint = probe(path).n_frames if stop is None else stop
+    video_info = probe(path, fps)
+    n_hint = video_info.n_frames if stop is None else stop
     t_fit = time.perf_counter()
     spool = _ProvisionalMasks(work_dir, video_id)
     shapes: list[list] = []  # per frame: per provisional slot (Shape, score, flags)
@@ -259,7 +267,7 @@ def segment_video(
         with masks_writer() as writer:
             for batch in spool.batches():
                 writer.write(_remap_batch(batch, mapping))
-        rows = TrackRows(video_id)
+        rows = TrackRows(video_id, heading_lag(video_info.fps))
         for t, row in enumerate(shapes):
             final = [None] * n_agents
             for s, item in enumerate(row):

@@ -271,6 +271,7 @@ def _tracks_rows(x, y):
                     angle=0.3,
                     major=10.0,
                     minor=4.0,
+                    heading=0.3,
                     score=1.0,
                     flags=0,
                 )

@@ -152,6 +152,11 @@ def test_tracks_measure_the_masks(pass_by):
         assert 30 < row.major < 42 and 12 < row.minor < 20
         assert abs(row.angle) < 0.5
         assert 0 < row.score <= 1
+    # Agent 1 walks towards +x, agent 2 towards -x: the motion-resolved heading says so.
+    for agent, facing in ((1, 0.0), (2, math.pi)):
+        h = df.loc[df.agent == agent, "heading"].to_numpy()
+        assert np.isfinite(h).all()
+        assert (np.cos(h - facing) > 0.8).mean() > 0.95, agent
 
 
 def test_synth_world_same_appearance_touching(tmp_path):
