@@ -30,13 +30,12 @@ DEMO_SYNTH = dict(
 #: CPU-sized stage settings shared by the demo's projects (see the README for the full ones).
 DEMO_STAGES: dict[str, dict[str, Any]] = {
     "segment": {"method": "background"},
+    # The discovery defaults (heading-aligned agent crops at 64 px), at a CPU budget.
     "discover": {
         "keypoints": 8,
-        "image_size": 128,
-        "frame_gap": 6,
-        "epochs": 6,
-        "steps_per_epoch": 100,
-        "batch_size": 8,
+        "frame_gap": 4,
+        "epochs": 5,
+        "steps_per_epoch": 60,
         "curriculum_epoch": 2,
         "overlay_samples": 4,
     },
@@ -45,16 +44,17 @@ DEMO_STAGES: dict[str, dict[str, Any]] = {
     "evaluate": {},
 }
 
-#: The projects of the demo: name -> changes to DEMO_STAGES.
+#: The projects of the demo: name -> changes to DEMO_STAGES. B-KinD sees whole frames
+#: (``input: auto`` resolves to frames without masking), at the same number of steps.
 VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
     "bkind-multi": {"discover": {"masking": "per_agent"}},
-    "bkind": {"discover": {"masking": "none"}},
+    "bkind": {"discover": {"masking": "none", "image_size": 96, "batch_size": 8}},
     "ground-truth": {"features": {"source": "gt"}, "evaluate": {"keypoints": False}},
 }
 
 QUICK_SYNTH = dict(frames=300, width=128, height=128)
 QUICK_STAGES = {
-    "discover": {"epochs": 2, "steps_per_epoch": 20, "image_size": 64, "curriculum_epoch": 1},
+    "discover": {"epochs": 2, "steps_per_epoch": 20, "curriculum_epoch": 1},
     "classify": {"seeds": [42], "epochs": 2, "channels": [16, 16, 16], "window": 30},
 }
 

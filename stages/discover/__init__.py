@@ -100,12 +100,17 @@ class DiscoverConfig:
     Input
     -----
     image_size
-        Side of the square network input (multiple of 32).
+        Side of the square network input (multiple of 32); ``None``: 64 for crops, 128 for
+        whole frames.
     letterbox
         Keep the aspect ratio by padding (``True``) or stretch to the square.
     input
         ``frame``: whole frames; ``crop``: one fixed-size crop around each agent's mask centroid
-        per frame and agent (each frame gives N samples).
+        per frame and agent (each frame gives N samples); ``auto`` (default): crops with
+        per-agent masking, whole frames with ``masking: none`` (the single-agent B-KinD
+        baseline of the paper). Agent-centred, heading-aligned crops are the default because
+        they were the lever that made discovered keypoints carry pose on the real fly videos
+        (issue-10 research; BENCHMARKS.md, "Real flies").
     crop_size
         Crop side in frame pixels; ``None`` = ``crop_scale`` x the 95th percentile of the mask
         diameter (twice the farthest mask pixel's distance from the centroid) over training frames.
@@ -154,10 +159,14 @@ class DiscoverConfig:
         where the frames differ); 0 = uniform.
     separation_weight, separation_sigma
         Separation loss ``exp(-d^2 / 2 sigma^2)`` between the keypoints of one agent (sigma in
-        [-1, 1] image coordinates; B-KinD: 0.08, weight 0.05).
+        [-1, 1] image coordinates; B-KinD: 0.08, weight 0.05). Off by default: on the real
+        fly crops it measured no effect (issue-10 research), and on whole frames it pushed the
+        keypoints to the mask edge in the first prototype.
     equivariance_weight
         Weight of the rotation-equivariance loss (keypoints of a 90/180/270-degree rotated input
-        against the rotated keypoints).
+        against the rotated keypoints; B-KinD: on after the curriculum epoch). Off by default,
+        like the recipe that was measured on real flies; heading-aligned crops already fix the
+        orientation of what the network sees.
     equivariance_rotations
         Rotated copies per step (1: one of the three at random; 3: all).
     curriculum_epoch
@@ -208,36 +217,36 @@ class DiscoverConfig:
     gauss_vars: tuple[float, ...] = (0.1, 0.1, 0.01, 0.01, 0.001)
     decoder_gaussians: Literal["per_agent", "summed"] = "summed"
 
-    image_size: int = 128
+    image_size: int | None = None
     letterbox: bool = True
-    input: Literal["frame", "crop"] = "frame"
+    input: Literal["auto", "frame", "crop"] = "auto"
     crop_size: float | None = None
-    crop_scale: float = 1.2
-    align: Literal["none", "major_axis", "heading"] = "none"
+    crop_scale: float = 0.85
+    align: Literal["none", "major_axis", "heading"] = "heading"
     crop_window: Literal["same", "own"] = "same"
     frame_gap: int | tuple[int, ...] = 6
     frame_stride: int = 1
 
-    target_scale: float = 1.0
+    target_scale: float = 0.5
     target_region: Literal["auto", "agents", "frame"] = "auto"
     region_dilate: int = 4
     recon_loss: Literal["auto", "perceptual", "mse"] = "auto"
     vgg_weights: str | None = None
-    grad_weight: float = 0.5
+    grad_weight: float = 0.0
     change_weight: float = 0.0
-    separation_weight: float = 0.05
+    separation_weight: float = 0.0
     separation_sigma: float = 0.08
-    equivariance_weight: float = 1.0
+    equivariance_weight: float = 0.0
     equivariance_rotations: int = 1
     curriculum_epoch: int = 4
 
     augment_flip: bool = False
-    augment_rotate: float = 0.0
-    augment_brightness: float = 0.0
+    augment_rotate: float = 15.0
+    augment_brightness: float = 0.2
 
     epochs: int = 15
     steps_per_epoch: int | None = None
-    batch_size: int = 8
+    batch_size: int = 16
     lr: float = 1e-3
     weight_decay: float = 1e-4
     schedule: Literal["constant", "cosine"] = "constant"
@@ -249,6 +258,14 @@ class DiscoverConfig:
     checkpoint_every: int = 0
     cache_mb: int = 2048
     overlay_samples: int = 4
+
+    def __post_init__(self) -> None:
+        # Resolve the automatic choices once, so the parameter hash, the checkpoint's config
+        # and every reader see the concrete values.
+        if self.input == "auto":
+            object.__setattr__(self, "input", "crop" if self.masking == "per_agent" else "frame")
+        if self.image_size is None:
+            object.__setattr__(self, "image_size", 64 if self.input == "crop" else 128)
 
     def gaps(self) -> tuple[int, ...]:
         """The frame gaps as a tuple."""

@@ -61,7 +61,8 @@ def run(ctx: StageContext) -> None:
         masks = ctx.upstream_path("segment", "masks", v.id)
         if not masks.is_file():
             raise ArtifactError(f"{masks}: masks of train video {v.id!r} are missing (run segment)")
-        tracks = ctx.upstream_path("segment", "tracks", v.id) if cfg.align == "heading" else None
+        heading = cfg.input == "crop" and cfg.align == "heading"
+        tracks = ctx.upstream_path("segment", "tracks", v.id) if heading else None
         sources.append(VideoSource(v.id, v.path, masks, tracks))
     # Each rank memory-maps its own copy of an oversized cache: one rank must never truncate
     # or delete a file that another has mapped.

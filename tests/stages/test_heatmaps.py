@@ -12,6 +12,7 @@ from pipeline.masks import MASKS_SCHEMA, encode_label_map
 from pipeline.store import ArtifactError, TableSpec, check_schema, write_table
 from stages.heatmaps import FLAG_ABSENT, FLAG_MASK_TOO_SMALL, HEATMAPS_SCHEMA
 from stages.heatmaps.run import paired_batches, rows_table
+from tests.stages.discover.conftest import FRAME_MODE
 
 
 def _frames_dir(root, n, h=24, w=40):
@@ -125,7 +126,11 @@ def _model(size, logits, n_copies, **overrides):
     from stages.discover import DiscoverConfig
     from stages.discover.model import BKinD
 
-    cfg = asdict(DiscoverConfig(keypoints=len(logits), image_size=size, **overrides))
+    cfg = asdict(
+        DiscoverConfig(
+            **{**dict(keypoints=len(logits), image_size=size), **FRAME_MODE, **overrides}
+        )
+    )
     cfg.update(n_copies=n_copies, n_agents=2)
     model = BKinD(cfg).eval()
     model.head = FixedHead(logits)
@@ -258,6 +263,7 @@ def pipeline_run(tmp_path_factory):
             "steps_per_epoch": 2,
             "batch_size": 2,
             "overlay_samples": 1,
+            **FRAME_MODE,
         },
         "heatmaps": {"batch_size": BATCH},
         "features": {"max_gap": 2},

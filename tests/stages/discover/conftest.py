@@ -93,6 +93,19 @@ def _one_thread():
     torch.set_num_threads(old)
 
 
+#: Whole frames with every loss term on, so the tests exercise all of them (the stage's
+#: defaults use heading-aligned crops and the reconstruction loss only).
+FRAME_MODE = dict(
+    input="frame",
+    target_scale=1.0,
+    grad_weight=0.5,
+    separation_weight=0.05,
+    equivariance_weight=1.0,
+    augment_rotate=0.0,
+    augment_brightness=0.0,
+)
+
+
 def tiny_config(**kw) -> DiscoverConfig:
     """A config small enough for CPU tests."""
     base = dict(
@@ -106,6 +119,7 @@ def tiny_config(**kw) -> DiscoverConfig:
         curriculum_epoch=0,
         overlay_samples=2,
         lr=2e-3,
+        **FRAME_MODE,
     )
     base.update(kw)
     return DiscoverConfig(**base)

@@ -39,7 +39,7 @@ from stages.discover.train import (
     sync_batchnorm,
     train,
 )
-from tests.stages.discover.conftest import tiny_config
+from tests.stages.discover.conftest import FRAME_MODE, tiny_config
 
 REPO = Path(__file__).resolve().parents[3]
 # lr is 2e-3 in both runs below; tolerances at about 5x the measured differences (module doc).
@@ -178,6 +178,7 @@ DISCOVER = dict(
     overlay_samples=1,
     recon_loss="mse",
     lr=2e-3,
+    **FRAME_MODE,
 )
 
 

@@ -26,10 +26,11 @@ from stages.discover.model import (
     imagenet_weights_path,
     soft_argmax,
 )
+from tests.stages.discover.conftest import FRAME_MODE  # noqa: E402
 
 
 def _model(**kw) -> BKinD:
-    cfg = DiscoverConfig(keypoints=3, image_size=32, width=0.0625, **kw)
+    cfg = DiscoverConfig(**{**dict(keypoints=3, image_size=32, width=0.0625), **FRAME_MODE, **kw})
     torch.manual_seed(0)
     return BKinD({**dataclasses.asdict(cfg), "n_copies": 2})
 

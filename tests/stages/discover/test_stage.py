@@ -16,6 +16,7 @@ from pipeline.runner import Runner
 from pipeline.stage import Artifact, Stage
 from stages.discover import STAGE as DISCOVER
 from stages.discover.inference import load_model
+from tests.stages.discover.conftest import FRAME_MODE
 
 
 @dataclass(frozen=True)
@@ -59,6 +60,7 @@ def synth_project(tmp_path_factory):
             "frame_gap": 3,
             "curriculum_epoch": 1,
             "overlay_samples": 2,
+            **FRAME_MODE,
         }
     }
     path.write_text(yaml.safe_dump(raw))
