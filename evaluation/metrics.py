@@ -356,3 +356,11 @@ def metrics_frame(rows: Iterable[tuple] | pd.DataFrame) -> pd.DataFrame:
     df["seed"] = df["seed"].astype("Int32")
     df["value"] = df["value"].astype("float64")
     return df.reset_index(drop=True)
+
+
+def headline(metrics: pd.DataFrame, metric: str) -> float | None:
+    """A project-level figure (no behaviour, no seed) of a ``metrics.parquet`` table, or None."""
+    sel = metrics[
+        (metrics["metric"] == metric) & metrics["seed"].isna() & metrics["behaviour"].isna()
+    ]
+    return float(sel["value"].iloc[0]) if len(sel) else None

@@ -313,7 +313,7 @@ def run(ctx) -> None:
     """Score what the project allows and write ``metrics.parquet`` and ``report.html``."""
     import pandas as pd
 
-    from evaluation.metrics import metrics_frame
+    from evaluation.metrics import headline, metrics_frame
     from evaluation.report import ReportData, write_report
 
     cfg = ctx.config
@@ -342,19 +342,13 @@ def run(ctx) -> None:
     for note in notes:
         logger.warning("evaluate: %s", note)
 
-    def headline(metric: str) -> float | None:
-        sel = metrics[
-            (metrics["metric"] == metric) & metrics["seed"].isna() & metrics["behaviour"].isna()
-        ]
-        return float(sel["value"].iloc[0]) if len(sel) else None
-
     ctx.info.update(
         {
-            "MAP_mean": headline("MAP_mean"),
-            "MAP_std": headline("MAP_std"),
-            "F1_macro_mean": headline("F1_macro_mean"),
+            "MAP_mean": headline(metrics, "MAP_mean"),
+            "MAP_std": headline(metrics, "MAP_std"),
+            "F1_macro_mean": headline(metrics, "F1_macro_mean"),
             **{
-                m: headline(m)
+                m: headline(metrics, m)
                 for m in metrics["metric"].unique()
                 if m.startswith(("pct_mse/", "pixel_error/"))
             },

@@ -30,26 +30,17 @@ import yaml
 from evaluation.synth.behaviour import LABELS, shares
 from evaluation.synth.config import SynthConfig
 from evaluation.synth.world import World
+from pipeline.formats import KEYPOINTS_GT as KEYPOINTS_GT_SPEC
+from pipeline.formats import LABELS as LABELS_SPEC
 from pipeline.masks import MASKS_SCHEMA, encode_label_map
 from pipeline.progress import progress
 from pipeline.store import TableSpec, TableWriter, atomic_path, atomic_write_bytes, write_table
 
 logger = logging.getLogger(__name__)
 
-KEYPOINTS_GT_SCHEMA = pa.schema(
-    [
-        ("video_id", pa.string()),
-        ("frame", pa.int32()),
-        ("agent", pa.int16()),
-        ("keypoint", pa.string()),
-        ("x", pa.float32()),
-        ("y", pa.float32()),
-        ("visible", pa.bool_()),
-    ]
-)
-LABELS_SCHEMA = pa.schema(
-    [("video_id", pa.string()), ("frame", pa.int32()), ("behavior", pa.string())]
-)
+# The project's input contracts, shared with the importers.
+KEYPOINTS_GT_SCHEMA = KEYPOINTS_GT_SPEC.schema
+LABELS_SCHEMA = LABELS_SPEC.schema
 
 _MASK_BATCH = 256  # rows per Parquet row group of the masks table
 

@@ -100,14 +100,6 @@ def write_variant(data_yaml: Path, out: Path, name: str, stages: dict[str, dict[
     return path
 
 
-def headline(metrics, metric: str) -> float | None:
-    """A project-level figure (no behaviour, no seed) from a metrics table."""
-    sel = metrics[
-        (metrics["metric"] == metric) & metrics["seed"].isna() & metrics["behaviour"].isna()
-    ]
-    return float(sel["value"].iloc[0]) if len(sel) else None
-
-
 def run_demo(
     out: Path,
     synth: dict[str, Any],
@@ -158,6 +150,8 @@ def run_demo(
 
 
 def run(args: argparse.Namespace) -> int:
+    from evaluation.metrics import headline
+
     t0 = time.perf_counter()
     synth = dict(DEMO_SYNTH, **(QUICK_SYNTH if args.quick else {}))
     stages = _merge(DEMO_STAGES, QUICK_STAGES if args.quick else {})

@@ -1,6 +1,7 @@
 """The whole pipeline end to end, through the demo's code path, at a tiny size."""
 
-from pipeline.cli.demo import VARIANTS, headline, run_demo
+from evaluation.metrics import headline
+from pipeline.cli.demo import VARIANTS, run_demo
 from pipeline.config import load_project
 from pipeline.runner import Runner
 

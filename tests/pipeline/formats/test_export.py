@@ -20,22 +20,8 @@ from pipeline.formats.overlay_video import PALETTE, write_overlay
 from pipeline.formats.sleap import write_analysis_h5
 from pipeline.runner import Runner
 from pipeline.stage import Artifact, Stage
+from stages.heatmaps import HEATMAPS_SCHEMA
 from tests.pipeline.formats.conftest import write_frame_folder
-
-HEATMAPS_SCHEMA = pa.schema(
-    [
-        ("video_id", pa.string()),
-        ("frame", pa.int32()),
-        ("agent", pa.int16()),
-        ("keypoint", pa.int16()),
-        ("x", pa.float32()),
-        ("y", pa.float32()),
-        ("confidence", pa.float32()),
-        ("var_x", pa.float32()),
-        ("var_y", pa.float32()),
-        ("cov_xy", pa.float32()),
-    ]
-)  # the heatmaps contract of DESIGN.md
 
 
 def heatmaps_table(video_id="v1", n_frames=5, n_agents=2, n_kp=3, size=(64, 48), seed=0):
@@ -62,6 +48,7 @@ def heatmaps_table(video_id="v1", n_frames=5, n_agents=2, n_kp=3, size=(64, 48),
             "var_x": 1.0,
             "var_y": 1.0,
             "cov_xy": 0.0,
+            "flags": np.where(absent, 1, 0),
         }
     )
     return pa.Table.from_pandas(df, preserve_index=False).cast(HEATMAPS_SCHEMA)
