@@ -11,6 +11,10 @@ of consecutive frames in which the agent is present and its axis turns smoothly)
 3. every frame of the run moving at least at the run's median speed votes +1 when the unwrapped
    axis points along its velocity and -1 when against; a negative total flips the whole run.
 
+A frame whose mask is nearly round (``elongation`` = major / minor below ``min_elongation``) has
+no trustworthy axis: it keeps the previous frame's heading instead of ending the run, so a
+courting fly with spread wings, whose grown mask is briefly round, does not flip head and tail.
+
 A run ends where the agent is absent, where frame numbers skip, or where the axis turns by more
 than ``max_turn`` between consecutive frames (a swap of the ellipse axes, or a mask split badly
 while animals touch). A run with no vote (the agent stands still, or a single frame) keeps the
@@ -29,6 +33,9 @@ import numpy as np
 
 MAX_TURN = math.pi / 3
 """Largest frame-to-frame turn of the axis (radians) that continues a run (60 degrees)."""
+
+MIN_ELONGATION = 1.3
+"""Masks rounder than this (major / minor axis) carry the previous frame's heading."""
 
 
 def heading_lag(fps: float | None) -> int:
@@ -52,6 +59,8 @@ def resolve_heading(
     frames: np.ndarray | None = None,
     lag: int = 1,
     max_turn: float = MAX_TURN,
+    elongation: np.ndarray | None = None,
+    min_elongation: float = MIN_ELONGATION,
 ) -> np.ndarray:
     """The direction each frame's agent faces, from its axis angle (mod pi) and its motion.
 
@@ -71,6 +80,10 @@ def resolve_heading(
         Frames each side of the central difference that gives the velocity.
     max_turn
         Largest axis turn (radians) between consecutive frames within one run.
+    elongation
+        (n,) major / minor axis ratio of each frame's mask; ``None``: every axis is trusted.
+    min_elongation
+        Frames with a rounder mask keep the previous frame's heading within a run.
 
     Returns
     -------
@@ -91,6 +104,11 @@ def resolve_heading(
     out = np.full(n, np.nan)
     if n == 0:
         return out
+    round_mask = (
+        np.zeros(n, bool)
+        if elongation is None
+        else ~(np.asarray(elongation, dtype=np.float64) >= min_elongation)
+    )
     consecutive = np.ones(n - 1, bool) if frames is None else np.diff(np.asarray(frames)) == 1
     # Unwrap across present neighbours; a run break is an absence, a skipped frame or a jump.
     unwrapped = np.full(n, np.nan)
@@ -104,6 +122,9 @@ def resolve_heading(
             run_start[t] = True
             continue
         prev = unwrapped[t - 1]
+        if round_mask[t]:
+            unwrapped[t] = prev  # no trustworthy axis: hold the heading through it
+            continue
         turn = _wrap(angle[t] - prev)
         # The nearer of angle and angle + pi: a turn of at most pi/2 either way.
         step = turn - np.pi if turn >= np.pi / 2 else turn + np.pi if turn < -np.pi / 2 else turn

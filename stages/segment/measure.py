@@ -125,6 +125,8 @@ class TrackRows:
         frame, agent = np.asarray(c["frame"], np.int64), np.asarray(c["agent"], np.int64)
         cx, cy = np.asarray(c["cx"], np.float64), np.asarray(c["cy"], np.float64)
         angle = np.asarray(c["angle"], np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            elongation = np.asarray(c["major"], np.float64) / np.asarray(c["minor"], np.float64)
         present = (np.asarray(c["flags"], np.int64) & ABSENT) == 0
         out = np.full(len(frame), np.nan, np.float32)
         for a in np.unique(agent):
@@ -137,5 +139,6 @@ class TrackRows:
                 present[rows],
                 frames=frame[rows],
                 lag=self.heading_lag,
+                elongation=elongation[rows],
             )
         return out

@@ -104,3 +104,19 @@ def test_bad_arguments_and_the_lag():
     with pytest.raises(ValueError, match="lag"):
         resolve_heading([1.0], [1.0], [0.0], [True], lag=0)
     assert heading_lag(30) == 6 and heading_lag(2) == 1 and heading_lag(None) == 1
+
+
+def test_round_masks_hold_the_heading_instead_of_flipping():
+    n = 120
+    truth = np.full(n, 0.4)
+    cx, cy = _walk(truth, 2.0)
+    angle = _mod_pi(truth.copy())
+    elong = np.full(n, 2.5)
+    # frames 50-69: the mask is nearly round and its axis is garbage (90 degrees off)
+    angle[50:70] = _mod_pi(truth[50:70] + np.pi / 2)
+    elong[50:70] = 1.05
+    h = resolve_heading(cx, cy, angle, np.ones(n, bool), lag=2, elongation=elong)
+    assert _agree(h, truth).all()
+    # without the elongation the garbage axis breaks the run
+    h_plain = resolve_heading(cx, cy, angle, np.ones(n, bool), lag=2)
+    assert not _agree(h_plain[50:70], truth[50:70]).all()
