@@ -15,8 +15,8 @@ import argparse
 import statistics
 import time
 
-import numpy as np
 import torch
+from discover_step import synthetic_data  # noqa: E402  (benchmarks/ is the script's folder)
 
 from stages.discover import DiscoverConfig
 from stages.discover.data import PairDataset, TrainingData
@@ -27,21 +27,6 @@ from stages.discover.train import (
     model_config,
     prepare_batch,
 )
-
-
-def synthetic_data(size: int, n: int, agents: int) -> TrainingData:
-    """Random frames with disc-shaped agents (content does not affect timing)."""
-    rng = np.random.default_rng(0)
-    yy, xx = np.mgrid[0:size, 0:size]
-    images = rng.integers(0, 255, (n, size, size, 3), dtype=np.uint8)
-    labels = np.zeros((n, size, size), np.uint8)
-    for i in range(n):
-        for a in range(1, agents + 1):
-            cx, cy = rng.uniform(0.2, 0.8, 2) * size
-            labels[i][(xx - cx) ** 2 + (yy - cy) ** 2 < (size / 8) ** 2] = a
-    pairs = np.stack([np.arange(n - 1), np.arange(1, n)], 1)
-    index = np.stack([np.zeros(n), np.arange(n), np.zeros(n)], 1).astype(np.int64)
-    return TrainingData(images, labels, pairs, index, "frame", agents)
 
 
 def time_steps(cfg: DiscoverConfig, data: TrainingData, device: str, steps: int, warmup: int):

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import platform
 import statistics
 import sys
 import time
@@ -39,6 +38,8 @@ REPO = Path(__file__).resolve().parents[1]
 for p in (REPO, REPO / "benchmarks"):
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
+
+from machine import cpu_name  # noqa: E402  (benchmarks/ is on sys.path above)
 
 log = logging.getLogger("gpu_pipeline")
 
@@ -94,15 +95,21 @@ def decode_fps(video: Path, masks: Path, batch: int) -> float:
 
 def predict_fps(project, cfg, video, masks: Path, device: str, repeats: int) -> float:
     """Frames/s of the model (with its preprocessing) on one decoded batch held in memory."""
+    import pyarrow.parquet as pq
     import torch
 
-    from stages.discover.inference import load_model, predict
+    from stages.discover.inference import load_model, predict, select_tracks, tracks_by_frame
     from stages.heatmaps.run import autocast_dtype, paired_batches, prepare_model
 
     model, mcfg = load_model(project.workdir / "discover" / "model.pt", device)
     model = prepare_model(model, device, cfg)
     dtype = autocast_dtype(cfg.precision, device)
-    _, images, labels = next(iter(paired_batches(video, masks, cfg.batch_size)))
+    frames, images, labels = next(iter(paired_batches(video, masks, cfg.batch_size)))
+    tracks = None
+    if mcfg.get("input") == "crop" and mcfg.get("align") == "heading":
+        # Heading-aligned crops need the segment tracks, as in the heatmaps stage.
+        table = pq.read_table(masks.with_name(masks.name.replace(".masks.", ".tracks.")))
+        tracks = select_tracks(tracks_by_frame(table, project.agents), frames)
     times = []
     with (
         torch.inference_mode(),
@@ -110,7 +117,7 @@ def predict_fps(project, cfg, video, masks: Path, device: str, repeats: int) -> 
     ):
         for i in range(repeats + 2):
             t0 = time.perf_counter()
-            predict(model, mcfg, images, labels, project.agents)
+            predict(model, mcfg, images, labels, project.agents, tracks=tracks)
             if device == "cuda":
                 torch.cuda.synchronize()
             if i >= 2:  # warm-up: cudnn autotuning, compilation
@@ -170,14 +177,7 @@ def machine(device: str) -> str:
         return (
             f"{torch.cuda.get_device_name(0)}, torch {torch.__version__}, CUDA {torch.version.cuda}"
         )
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_name()
     return f"CPU only ({cpu}), {torch.get_num_threads()} torch thread(s), torch {torch.__version__}"
 
 

@@ -33,6 +33,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from benchmarks.machine import cpu_name  # noqa: E402  (the repository is on sys.path above)
+
 log = logging.getLogger("heatmaps_throughput")
 
 
@@ -170,14 +172,7 @@ def _prepare(out: Path, frames: int, short: int, size: int, width: int, height: 
 
 
 def _machine() -> str:
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_name()
     return f"{cpu}, {os.cpu_count()} cores, no GPU used (device: cpu), Python {platform.python_version()}"
 
 
