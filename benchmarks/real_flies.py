@@ -14,7 +14,11 @@ train clip's frames and scored on the last 20% of the whole video:
 * ``bkind_multi``: the discovered per-agent keypoints (the recipe below, ``masking: per_agent``);
 * ``bkind``: the single-agent baseline (``masking: none``, whole frames), same steps;
 * ``centroid``: mask centroids; ``ellipse``: centroid + cos 2θ, sin 2θ, axes;
-* ``bkind_multi+centroid``: both input sets side by side.
+* ``bkind_multi+centroid``: both input sets side by side;
+* ``untrained``: a control, the ``bkind_multi`` pipeline whose network stays at its random
+  initialisation (``lr`` 1e-9: the same steps calibrate the BatchNorm statistics, the weights
+  do not move). It measures what heading-aligned crops, gating and soft-argmax give without
+  any learning: what the training must add to.
 
 Ground-truth identities are matched to mask slots per clip by the best global assignment of
 "the GT thorax lies on slot n's mask" counts. Besides %-MSE and pixel error (overall and per
@@ -411,7 +415,11 @@ def evaluate_video(name: str, args, results: list, parts: dict, consist: dict) -
     w, h, nodes = data["width"], data["height"], data["nodes"]
     clips = data["clips"]
     seg_cfg = segment_full_video(name, root, {"method": "background"}, data)
-    variants = {"bkind_multi": dict(RECIPE), "bkind": dict(BKIND)}
+    variants = {
+        "bkind_multi": dict(RECIPE),
+        "bkind": dict(BKIND),
+        "untrained": {**RECIPE, "lr": 1e-9},
+    }
     for v in variants.values():
         v.update(
             epochs=args.epochs, steps_per_epoch=max(1, args.steps // args.epochs), seed=args.seed
@@ -464,7 +472,7 @@ def evaluate_video(name: str, args, results: list, parts: dict, consist: dict) -
         gts[part] = gts[part][c["first"] :]
     part_names = [n for _ in range(2) for n in nodes]
     base = None
-    for key in ["centroid", "ellipse", "bkind", "bkind_multi", "bkind_multi+centroid"]:
+    for key in ["centroid", "ellipse", "bkind", "untrained", "bkind_multi", "bkind_multi+centroid"]:
         if key not in inputs:
             continue
         r = keypoint_regression(
@@ -544,6 +552,8 @@ def markdown(results, parts, consist, args, wall) -> str:
         "from all agents' keypoints (x/W, y/H) to both flies' SLEAP keypoints.",
         f"`bkind_multi` settings: `{json.dumps(RECIPE)}`.",
         f"`bkind` settings: `{json.dumps(BKIND)}`.",
+        "`untrained`: the `bkind_multi` settings with `lr` 1e-9 (a control: random weights, "
+        "BatchNorm statistics calibrated over the same steps).",
         "",
         "| video | variant | %-MSE | mean px error | vs centroids | CPU min (stages run: segment import, discover, heatmaps) |",
         "|---|---|---|---|---|---|",

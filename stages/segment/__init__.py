@@ -20,7 +20,8 @@ Outputs per video (see :data:`TRACKS_SCHEMA` and :data:`pipeline.masks.MASKS_SCH
     towards +y (image rows go down); ``major`` and ``minor`` are full axis lengths
     (4 sqrt(eigenvalue) of the pixel covariance, as in regionprops). ``heading`` is the
     direction the animal faces, in radians in [-pi, pi), from +x towards +y like ``angle``:
-    ``angle`` or ``angle + pi``, the sign resolved from the *motion* (the axis is unwrapped over
+    the axis of the body core (the mask's strong-contrast pixels, ``heading_axis``) or of the
+    mask, the sign resolved from the *motion* (the axis is unwrapped over
     each run of frames where the agent is present, and each run takes the sign that most of its
     faster frames move along; see :mod:`stages.segment.heading`), so an animal walking
     backwards for a whole run is given the opposite heading. ``score`` is
@@ -173,6 +174,13 @@ class SegmentConfig:
     relink_margin
         How much lower (in cost units, roughly standard deviations) the swapped assignment's
         cost must be for the relinker to swap.
+    heading_axis
+        The axis the ``heading`` is resolved on: ``core``, the ellipse of the mask's body core
+        (pixels above ``threshold`` for ``background``; the Otsu-brighter or -darker half of
+        the mask's pixels in the frame for imports, which then read the video), falling back
+        to the mask when the core is under a fifth of it; ``mask``, the mask's own ellipse.
+        Grown masks with spread wings or legs are often nearly round, which flips head and
+        tail; the core is not (see :mod:`stages.segment.measure`).
     frame_count_check
         ``error``: a video that decodes fewer frames than its container reports is an error;
         ``warn``: log it and use the frames that decode.
@@ -205,6 +213,7 @@ class SegmentConfig:
     max_missing: int = 25
     relink: bool = True
     relink_margin: float = 2.0
+    heading_axis: Literal["core", "mask"] = "core"
     frame_count_check: Literal["error", "warn"] = "error"
 
     def validate(self) -> None:

@@ -51,11 +51,11 @@ from scipy.optimize import linear_sum_assignment
 
 from pipeline.masks import encode_label_map
 from pipeline.progress import progress
-from pipeline.video import probe
+from pipeline.video import iter_frames, probe
 from stages.segment import OVERLAP
 from stages.segment.background import SegmentError
 from stages.segment.heading import heading_lag
-from stages.segment.measure import TrackRows, measure_label_map
+from stages.segment.measure import TrackRows, contrast_core, core_shape, measure_label_map
 
 log = logging.getLogger(__name__)
 
@@ -649,6 +649,9 @@ def import_masks(
     slots = np.array([slot_of[k] for k in known], np.int64)
     rows = TrackRows(video_id, heading_lag(info.fps))
     frames_seen = 0
+    video = None
+    if config.heading_axis == "core":
+        video = iter_frames(video_path, gray=True, on_mismatch=config.frame_count_check)
     with masks_writer() as writer:
         batch_f, batch_png, batch_hw = [], [], []
         for fm in progress(src.frames(), desc=f"import {video_id}", total=src.n):
@@ -657,6 +660,11 @@ def import_masks(
             hit = (known[pos] == fm.ids) & (fm.ids > 0)
             labels = np.where(hit, slots[pos], 0).astype(np.uint8 if n_agents < 256 else np.uint16)
             shapes = measure_label_map(labels, n_agents)
+            axes = (
+                {}
+                if video is None
+                else _core_axes(video, fm.frame, video_path, labels, shapes, config)
+            )
             by_slot_score: dict[int, float] = {}
             by_slot_flags: dict[int, int] = {}
             for oid, s in fm.scores.items():
@@ -672,6 +680,7 @@ def import_masks(
                     shapes[slot],
                     by_slot_score.get(slot, 1.0),
                     by_slot_flags.get(slot, 0),
+                    axes.get(slot),
                 )
             batch_f.append(fm.frame)
             batch_png.append(encode_label_map(labels))
@@ -682,6 +691,8 @@ def import_masks(
                 batch_f, batch_png, batch_hw = [], [], []
         if batch_f:
             writer.write(_table(video_id, batch_f, batch_hw, batch_png))
+    if video is not None:
+        video.close()
     tracks = rows.table()
     flags = tracks.column("flags").to_numpy()
     return {
@@ -694,6 +705,32 @@ def import_masks(
         "absent_rows": int((flags & 1).sum()),
         "overlap_rows": int((flags & OVERLAP > 0).sum()),
     }
+
+
+def _core_axes(video, frame: int, video_path: Path, labels: np.ndarray, shapes: dict, config):
+    """Body-core shapes per slot for the heading (:func:`stages.segment.measure.contrast_core`).
+
+    ``video`` yields the video's grey frames in step with the imported frames.
+    """
+    got = next(video, None)
+    if got is None or got[0] != frame:
+        where = "ended" if got is None else f"gave frame {got[0]}"
+        raise MaskImportError(
+            f"{video_path}: the video {where} where the imported masks have frame {frame} "
+            "(set stages.segment heading_axis: mask to resolve headings on the masks alone)"
+        )
+    gray = got[1]
+    h, w = labels.shape
+    out = {}
+    for slot, shape in shapes.items():
+        if shape.area == 0:
+            continue
+        x0, y0 = max(shape.x0 - 2, 0), max(shape.y0 - 2, 0)
+        x1, y1 = min(shape.x1 + 2, w), min(shape.y1 + 2, h)
+        mask = labels[y0:y1, x0:x1] == slot
+        core = contrast_core(mask, gray[y0:y1, x0:x1], config.polarity)
+        out[slot] = core_shape(mask, core, x0, y0)
+    return out
 
 
 def _table(video_id, frames, hw, pngs):

@@ -1,4 +1,12 @@
-"""Per-agent measurements (area, box, centroid, moment ellipse) and the tracks table."""
+"""Per-agent measurements (area, box, centroid, moment ellipse) and the tracks table.
+
+The head/tail axis that the ``heading`` column is resolved from is measured on the agent's
+*body core* when there is one (:func:`core_shape`): the mask's pixels of strong contrast. A mask
+grown to include spread wings and legs can be nearly round, or longest across the wings, while
+the bright (or dark) body inside it stays an elongated ellipse along the animal. On the shared
+fly videos the core axis gave the right head/tail sign in 100% (centered_pair) and 99.8%
+(fly_pair_3000) of frames, against 97.6% and 95.5% from the whole mask.
+"""
 
 from __future__ import annotations
 
@@ -31,6 +39,11 @@ class Shape:
 
 
 ABSENT_SHAPE = Shape(0, -1, -1, -1, -1, math.nan, math.nan, math.nan, math.nan, math.nan)
+
+CORE_MIN_FRACTION = 0.2
+"""A body core smaller than this fraction of its mask (or than 5 px) is not trusted."""
+
+_OPEN3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 
 
 def measure(mask: np.ndarray, x_off: int = 0, y_off: int = 0) -> Shape:
@@ -66,6 +79,41 @@ def measure(mask: np.ndarray, x_off: int = 0, y_off: int = 0) -> Shape:
     )
 
 
+def core_shape(mask: np.ndarray, core: np.ndarray, x_off: int = 0, y_off: int = 0) -> Shape | None:
+    """The shape of a mask's body core (``core & mask``), or ``None`` when it is too small.
+
+    ``mask`` and ``core`` are boolean arrays of the same shape whose top-left pixel is at
+    ``(x_off, y_off)`` of the frame. The core is opened with a 3x3 disc first, so thin
+    strong-contrast slivers (a leg, an edge) do not decide the axis.
+    """
+    body = cv2.morphologyEx((mask & core).astype(np.uint8), cv2.MORPH_OPEN, _OPEN3)
+    n = int(body.sum())
+    if n < max(5, CORE_MIN_FRACTION * int(mask.sum())):
+        return None
+    return measure(body.astype(bool), x_off, y_off)
+
+
+def contrast_core(mask: np.ndarray, gray: np.ndarray, polarity: str = "auto") -> np.ndarray:
+    """The body core of a mask from the frame alone: its Otsu-brighter (or darker) pixels.
+
+    For masks made elsewhere (imports), where there is no background model. ``gray`` is the
+    frame cut to the same box as ``mask`` plus a margin of at least 2 px where the box allows
+    (the ring around the mask decides the polarity when ``polarity`` is ``auto``: the body is
+    the side of the Otsu threshold that differs from its surroundings).
+    """
+    if mask.shape != gray.shape:
+        raise ValueError(f"contrast_core: mask {mask.shape} and frame {gray.shape} differ")
+    vals = gray[mask]
+    if len(vals) < 5:
+        return mask.copy()
+    t = cv2.threshold(vals.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)[0]
+    if polarity == "auto":
+        ring = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) & ~mask
+        around = float(gray[ring].mean()) if ring.any() else float(vals.min())
+        polarity = "light-on-dark" if float(vals.mean()) >= around else "dark-on-light"
+    return mask & ((gray > t) if polarity == "light-on-dark" else (gray <= t))
+
+
 def measure_label_map(labels: np.ndarray, n_agents: int) -> dict[int, Shape]:
     """Shapes of slots 1..n_agents in a label map (slots that are missing are absent)."""
     out = {}
@@ -84,7 +132,8 @@ class TrackRows:
 
     The ``heading`` column is derived when the table is made, from each agent's whole track
     (:func:`stages.segment.heading.resolve_heading`, centroid differences over
-    ``heading_lag`` frames each side).
+    ``heading_lag`` frames each side), on the axis of each row's ``axis`` shape (the body core)
+    where one was given and on the mask's own ellipse otherwise.
     """
 
     _COLUMNS = [f.name for f in TRACKS_SCHEMA if f.name != "heading"]
@@ -93,12 +142,25 @@ class TrackRows:
         self.video_id = video_id
         self.heading_lag = heading_lag
         self._cols: dict[str, list] = {c: [] for c in self._COLUMNS if c != "video_id"}
+        self._axis: list[tuple[float, float]] = []  # (angle, major / minor) for the heading
 
     def __len__(self) -> int:
         return len(self._cols["frame"])
 
-    def add(self, frame: int, agent: int, shape: Shape, score: float, flags: int) -> None:
-        """Append one row; an absent shape always carries the :data:`ABSENT` flag."""
+    def add(
+        self,
+        frame: int,
+        agent: int,
+        shape: Shape,
+        score: float,
+        flags: int,
+        axis: Shape | None = None,
+    ) -> None:
+        """Append one row; an absent shape always carries the :data:`ABSENT` flag.
+
+        ``axis``: the shape whose ellipse gives the head/tail axis (see :func:`core_shape`);
+        ``None``: the mask's own.
+        """
         if shape.area == 0:
             flags |= ABSENT
             score = 0.0
@@ -109,6 +171,8 @@ class TrackRows:
             c[name].append(getattr(shape, name))
         c["score"].append(score)
         c["flags"].append(flags)
+        a = shape if axis is None or shape.area == 0 else axis
+        self._axis.append((a.angle, a.major / a.minor if a.minor > 0 else math.inf))
 
     def table(self) -> pa.Table:
         """The rows so far as a table of :data:`TRACKS_SCHEMA`."""
@@ -124,9 +188,8 @@ class TrackRows:
         c = self._cols
         frame, agent = np.asarray(c["frame"], np.int64), np.asarray(c["agent"], np.int64)
         cx, cy = np.asarray(c["cx"], np.float64), np.asarray(c["cy"], np.float64)
-        angle = np.asarray(c["angle"], np.float64)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            elongation = np.asarray(c["major"], np.float64) / np.asarray(c["minor"], np.float64)
+        axis = np.asarray(self._axis, np.float64).reshape(-1, 2)
+        angle, elongation = axis[:, 0], axis[:, 1]
         present = (np.asarray(c["flags"], np.int64) & ABSENT) == 0
         out = np.full(len(frame), np.nan, np.float32)
         for a in np.unique(agent):

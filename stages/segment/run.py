@@ -23,7 +23,7 @@ from pipeline.video import iter_frames, prefetch, probe
 from stages.segment import RELINKED, SegmentConfig
 from stages.segment.background import SegmentError, fit_background
 from stages.segment.heading import heading_lag
-from stages.segment.measure import ABSENT_SHAPE, TrackRows, measure
+from stages.segment.measure import ABSENT_SHAPE, TrackRows, core_shape, measure
 from stages.segment.tracking import Tracker, relink
 
 log = logging.getLogger(__name__)
@@ -211,13 +211,14 @@ def segment_video(
             if i != expected:
                 raise SegmentError(f"{path}: frame {i} arrived after frame {expected - 1}")
             expected += 1
-            obs = tracker.update(i, model.blobs(gray), gray)
+            high, low, diff = model.foreground(gray)
+            obs = tracker.update(i, model.blobs_from_foreground(high, low, diff), gray)
             labels = np.zeros(gray.shape, np.uint8 if n_agents < 256 else np.uint16)
             row, fx, fy, ff, fg = [], [], [], [], []
             for slot, o in enumerate(obs, start=1):
                 seg = o.segment
                 if seg is None:
-                    row.append((ABSENT_SHAPE, 0.0, o.flags))
+                    row.append((ABSENT_SHAPE, 0.0, o.flags, None))
                     fx.append(math.nan)
                     fy.append(math.nan)
                     ff.append((math.nan, math.nan, math.nan))
@@ -226,7 +227,11 @@ def segment_video(
                 y1, x1 = seg.y0 + seg.mask.shape[0], seg.x0 + seg.mask.shape[1]
                 labels[seg.y0 : y1, seg.x0 : x1][seg.mask] = slot
                 shape = measure(seg.mask, seg.x0, seg.y0)
-                row.append((shape, math.exp(-o.cost), o.flags))
+                axis = None
+                if config.heading_axis == "core":
+                    seeds = high[seg.y0 : y1, seg.x0 : x1] > 0
+                    axis = core_shape(seg.mask, seeds, seg.x0, seg.y0)
+                row.append((shape, math.exp(-o.cost), o.flags, axis))
                 fx.append(shape.cx)
                 fy.append(shape.cy)
                 bright = float(gray[seg.y0 : y1, seg.x0 : x1][seg.mask].mean())
@@ -272,10 +277,10 @@ def segment_video(
             final = [None] * n_agents
             for s, item in enumerate(row):
                 final[mapping[t, s]] = item
-            for slot, (shape, score, flags) in enumerate(final, start=1):
+            for slot, (shape, score, flags, axis) in enumerate(final, start=1):
                 if t in swap_frames:
                     flags |= RELINKED
-                rows.add(t, slot, shape, score, flags)
+                rows.add(t, slot, shape, score, flags, axis)
     finally:
         spool.remove()
     tracks = rows.table()
