@@ -18,6 +18,8 @@ from typing import Any, Literal
 
 import yaml
 
+from pipeline.video import Clip
+
 VIDEO_ID_RE = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9._-]*$")
 SPLITS = ("train", "test")
 DEVICES = ("auto", "cpu", "cuda")
@@ -29,7 +31,12 @@ class ProjectError(ValueError):
 
 @dataclass(frozen=True)
 class VideoSpec:
-    """One video of a project, with paths resolved to absolute paths."""
+    """One video of a project, with paths resolved to absolute paths.
+
+    ``frames``: ``(start, stop)`` when the project uses only frames ``start <= i < stop`` of
+    the file (``stop`` ``None``: to the end); that range is then the video, and its frame
+    ``start`` is the video's frame 0 in every table.
+    """
 
     id: str
     path: Path
@@ -38,6 +45,14 @@ class VideoSpec:
     labels: Path | None = None
     keypoints_gt: Path | None = None
     masks_gt: Path | None = None
+    frames: tuple[int, int | None] | None = None
+
+    @property
+    def source(self) -> Path | Clip:
+        """What the frame readers of :mod:`pipeline.video` take: the path, or its frame range."""
+        if self.frames is None:
+            return self.path
+        return Clip(self.path, self.frames[0], self.frames[1])
 
 
 @dataclass(frozen=True)
@@ -65,7 +80,7 @@ class Project:
 
 
 _TOP_KEYS = {"workdir", "agents", "videos", "stages", "device"}
-_VIDEO_KEYS = {"id", "path", "split", "fps", "labels", "keypoints_gt", "masks_gt"}
+_VIDEO_KEYS = {"id", "path", "split", "fps", "labels", "keypoints_gt", "masks_gt", "frames"}
 
 
 def _unknown_key_error(where: str, key: str, known: set[str] | list[str]) -> ProjectError:
@@ -239,7 +254,27 @@ def _load_video(base: Path, raw: Any, i: int, where: str) -> VideoSpec:
             if not p.exists():
                 raise ProjectError(f"{w}.{key}: file {p} does not exist")
             optional[key] = p
+    if raw.get("frames") is not None:
+        optional["frames"] = _frame_range(raw["frames"], f"{w}.frames")
     return VideoSpec(id=vid, path=path, split=split, fps=fps, **optional)
+
+
+def _frame_range(raw: Any, where: str) -> tuple[int, int | None]:
+    """``[start, stop]`` (``stop`` may be null) as a checked ``(start, stop)``."""
+    bad = ProjectError(
+        f"{where}: expected [start, stop] frame numbers (stop exclusive, null for the end), "
+        f"got {raw!r}"
+    )
+    if not isinstance(raw, list | tuple) or len(raw) != 2:
+        raise bad
+    start, stop = raw
+    if isinstance(start, bool) or not isinstance(start, int) or start < 0:
+        raise bad
+    if stop is not None and (isinstance(stop, bool) or not isinstance(stop, int)):
+        raise bad
+    if stop is not None and stop <= start:
+        raise ProjectError(f"{where}: stop ({stop}) must be greater than start ({start})")
+    return int(start), None if stop is None else int(stop)
 
 
 def load_project(path: str | Path, stages: typing.Sequence[Any] | None = None) -> Project:

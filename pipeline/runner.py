@@ -169,6 +169,13 @@ class Runner:
                 for rec in man.get("outputs", []):
                     inputs[rec["path"]] = current_hash(rec, self.project.workdir) or "missing"
         for v in covered:
+            # How a video is read is an input too: a new frame range or frame rate is new data.
+            if v.frames is not None:
+                inputs[f"frames:{v.id}"] = (
+                    f"{v.frames[0]}:{'' if v.frames[1] is None else v.frames[1]}"
+                )
+            if v.fps is not None:
+                inputs[f"fps:{v.id}"] = repr(float(v.fps))
             for p in stage.inputs(self.project, v):
                 p = Path(p)
                 if not p.exists():

@@ -10,6 +10,9 @@ count the container reports. Fewer decoded frames than announced means a truncat
 file: by default that is a :class:`VideoError` naming the file and the last good frame
 (``on_mismatch="warn"`` logs it instead). More decoded frames than announced only means the
 container's count was an estimate; it is logged.
+
+Every reader takes a path or a :class:`Clip`, a frame range of a file that is read as a video of
+its own: its frame ``start`` is frame 0 (a project's ``frames: [start, stop]``).
 """
 
 from __future__ import annotations
@@ -50,6 +53,36 @@ class VideoInfo:
     height: int
 
 
+@dataclass(frozen=True)
+class Clip:
+    """Frames ``start <= i < stop`` of a video file or frame folder, renumbered from 0.
+
+    ``stop`` ``None``: to the end of the file.
+    """
+
+    path: Path
+    start: int = 0
+    stop: int | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "path", Path(self.path))
+        if self.start < 0 or (self.stop is not None and self.stop <= self.start):
+            raise ValueError(f"{self.path}: bad frame range [{self.start}, {self.stop})")
+
+    def __str__(self) -> str:
+        return f"{self.path} [frames {self.start}:{'' if self.stop is None else self.stop}]"
+
+
+VideoSource = str | Path | Clip
+
+
+def _split(src: VideoSource) -> tuple[Path, int, int | None]:
+    """The file, and the absolute frame range that a source covers."""
+    if isinstance(src, Clip):
+        return src.path, src.start, src.stop
+    return Path(src), 0, None
+
+
 def _frame_files(path: Path) -> list[Path]:
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in FRAME_SUFFIXES)
     if not files:
@@ -66,16 +99,30 @@ def _read_image(path: Path, gray: bool) -> np.ndarray:
     return img if gray else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def probe(path: str | Path, fps: float | None = None) -> VideoInfo:
-    """Frame count, frame rate and size of a video file or frame folder.
+def probe(path: VideoSource, fps: float | None = None) -> VideoInfo:
+    """Frame count, frame rate and size of a video file or frame folder (or a clip of one).
 
     Parameters
     ----------
     path
-        Video file or folder of frames.
+        Video file, folder of frames, or :class:`Clip` (its frame count is that of its range).
     fps
         Frame rate to report for a frame folder (default 30) or to override the container's.
+
+    Raises
+    ------
+    VideoError
+        The video cannot be opened, or a clip starts past the video's last frame.
     """
+    if isinstance(path, Clip):
+        info = probe(path.path, fps)
+        n = info.n_frames if path.stop is None else min(info.n_frames, path.stop)
+        if path.start >= n:
+            raise VideoError(
+                f"{path.path}: the frame range starts at frame {path.start}, but the video has "
+                f"{info.n_frames} frames"
+            )
+        return VideoInfo(info.path, n - path.start, info.fps, info.width, info.height)
     import cv2
 
     path = Path(path)
@@ -123,7 +170,7 @@ def _check_count(path: Path, decoded: int, reported: int, on_mismatch: str) -> N
 
 
 def iter_frames(
-    path: str | Path,
+    path: VideoSource,
     start: int = 0,
     stop: int | None = None,
     gray: bool = False,
@@ -134,7 +181,8 @@ def iter_frames(
     Parameters
     ----------
     path
-        Video file or folder of frames (sorted by file name).
+        Video file, folder of frames (sorted by file name), or :class:`Clip` (``start``,
+        ``stop`` and the yielded indices then count from the clip's first frame).
     start, stop
         Frame range; frames before ``start`` are decoded and dropped (frame-exact).
     gray
@@ -153,9 +201,20 @@ def iter_frames(
     -----
     Memory does not grow with the video's length.
     """
+    path, offset, end = _split(path)
+    last = None if stop is None else offset + stop
+    if end is not None:
+        last = end if last is None else min(last, end)
+    for i, img in _iter_file(path, offset + start, last, gray, on_mismatch):
+        yield i - offset, img
+
+
+def _iter_file(
+    path: Path, start: int, stop: int | None, gray: bool, on_mismatch: str
+) -> Iterator[tuple[int, np.ndarray]]:
+    """:func:`iter_frames` on a whole file, with absolute frame numbers."""
     import cv2
 
-    path = Path(path)
     if path.is_dir():
         files = _frame_files(path)
         shape = None
@@ -237,10 +296,13 @@ def prefetch(iterator: Iterator, size: int = 8) -> Iterator:
         thread.join(timeout=5)
 
 
-def count_frames(path: str | Path) -> int:
+def count_frames(path: VideoSource) -> int:
     """Exact number of frames, by decoding a video file to its end (no colour conversion)."""
     import cv2
 
+    if isinstance(path, Clip):
+        n = count_frames(path.path)
+        return max(0, (n if path.stop is None else min(n, path.stop)) - path.start)
     path = Path(path)
     if path.is_dir():
         return len(_frame_files(path))
@@ -256,7 +318,7 @@ def count_frames(path: str | Path) -> int:
     return n
 
 
-def read_frames(path: str | Path, indices: Sequence[int], gray: bool = False) -> np.ndarray:
+def read_frames(path: VideoSource, indices: Sequence[int], gray: bool = False) -> np.ndarray:
     """Frames at ``indices`` (any order, repeats allowed) as an array (n, H, W[, 3]).
 
     Decodes sequentially from the smallest to the largest index, keeping only the frames asked for.
@@ -277,8 +339,8 @@ def read_frames(path: str | Path, indices: Sequence[int], gray: bool = False) ->
     return np.stack([got[int(i)] for i in indices])
 
 
-def sample_frames(path: str | Path, n: int, gray: bool = True) -> np.ndarray:
-    """About ``n`` frames spread evenly over the whole video, as an array (n', H, W[, 3]).
+def sample_frames(path: VideoSource, n: int, gray: bool = True) -> np.ndarray:
+    """About ``n`` frames spread evenly over the whole video (or clip), as (n', H, W[, 3]).
 
     For statistics (a background median, an intensity threshold), not for per-frame
     results. On a video file it either seeks to each sample (not guaranteed frame-exact) or
@@ -290,12 +352,13 @@ def sample_frames(path: str | Path, n: int, gray: bool = True) -> np.ndarray:
 
     import cv2
 
-    path = Path(path)
     info = probe(path)
     total = info.n_frames if info.n_frames > 0 else count_frames(path)
+    path, offset, _ = _split(path)
     if total <= 0:
         raise VideoError(f"{path}: video has no frames")
-    idx = [int(i) for i in np.unique(np.linspace(0, total - 1, min(n, total)).round())]
+    idx = [offset + int(i) for i in np.unique(np.linspace(0, total - 1, min(n, total)).round())]
+    total += offset  # from here on, frame numbers of the file
     if path.is_dir():
         files = _frame_files(path)
         return np.stack([_read_image(files[i], gray) for i in idx])

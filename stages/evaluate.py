@@ -173,7 +173,7 @@ def _classification(ctx, notes: list[str]):
 def _frame_size(v: VideoSpec) -> tuple[int, int]:
     from pipeline.video import probe
 
-    info = probe(v.path, v.fps)
+    info = probe(v.source, v.fps)
     return info.width, info.height
 
 
@@ -295,7 +295,7 @@ def _stills(ctx, n: int) -> list[tuple[str, object]]:
         if len(frames) == 0:
             frames = np.sort(heat["frame"].unique())
         chosen = frames[np.linspace(0, len(frames) - 1, k).round().astype(int)]
-        images = read_frames(v.path, [int(f) for f in chosen])
+        images = read_frames(v.source, [int(f) for f in chosen])
         for f, img in zip(chosen, images, strict=True):
             img = np.ascontiguousarray(img if img.ndim == 3 else np.stack([img] * 3, axis=-1))
             radius = max(2, round(min(img.shape[:2]) / 80))

@@ -89,7 +89,7 @@ def export_video(project, video, fmt: str, out_dir: Path, stages=None) -> Path:
         )
     from pipeline.formats.overlay_video import write_overlay
 
-    return write_overlay(video.path, pose, out, fps=video.fps)
+    return write_overlay(video.source, pose, out, fps=video.fps)
 
 
 def run(args: argparse.Namespace) -> int:

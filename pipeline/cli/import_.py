@@ -2,8 +2,9 @@
 
   bkind import calms21 ROOT --out DIR [--videos DIR] [--skip-missing-videos]
   bkind import flyvsfly ROOT --out DIR [--split train|test] [--skip-missing-videos]
-  bkind import sleap FILE.slp|FILE.analysis.h5 --video V --out DIR [--id ID] [--split S] [--agents N]
-  bkind import dlc FILE.h5|FILE.csv --video V --out DIR [--id ID] [--split S]
+  bkind import sleap FILE.slp|FILE.analysis.h5 --video V --out DIR [--id ID] [--split S]
+                     [--test-fraction F] [--agents N]
+  bkind import dlc FILE.h5|FILE.csv --video V --out DIR [--id ID] [--split S] [--test-fraction F]
 
 Writes DIR/project.yaml, ground-truth keypoints (DIR/gt/<id>.keypoints.parquet), behaviour
 labels (DIR/labels/<id>.parquet) and DIR/sources.csv (video id -> source). CalMS21 and Fly vs.
@@ -44,6 +45,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="sleap/dlc: split of the video (default train); flyvsfly: split of movies whose "
         "path has no train/test folder",
     )
+    parser.add_argument(
+        "--test-fraction",
+        type=float,
+        metavar="F",
+        help="sleap/dlc: cut the video into <id>_train (the first frames) and <id>_test (the "
+        "last F of them, e.g. 0.2), frame ranges of the same file, so the keypoint "
+        "regression can be scored",
+    )
     parser.add_argument("--agents", type=int, metavar="N", help="sleap: number of tracks to keep")
     parser.add_argument(
         "--videos",
@@ -69,10 +78,13 @@ def _check_options(args: argparse.Namespace) -> str | None:
         "--videos": (args.videos, args.format != "calms21"),
         "--skip-missing-videos": (args.skip_missing_videos or None, per_video),
         "--split": (args.split, args.format == "calms21"),
+        "--test-fraction": (args.test_fraction, not per_video),
     }
     for opt, (value, wrong) in not_for.items():
         if value is not None and wrong:
             return f"bkind import {args.format}: {opt} does not apply to this format"
+    if args.test_fraction is not None and args.split is not None:
+        return f"bkind import {args.format}: give --split or --test-fraction, not both"
     return None
 
 
@@ -97,12 +109,25 @@ def run(args: argparse.Namespace) -> int:
             from pipeline.formats.sleap import import_sleap
 
             path = import_sleap(
-                args.src, args.video, args.out, args.video_id, args.split or "train", args.agents
+                args.src,
+                args.video,
+                args.out,
+                args.video_id,
+                args.split or "train",
+                args.agents,
+                test_fraction=args.test_fraction,
             )
         else:
             from pipeline.formats.dlc import import_dlc
 
-            path = import_dlc(args.src, args.video, args.out, args.video_id, args.split or "train")
+            path = import_dlc(
+                args.src,
+                args.video,
+                args.out,
+                args.video_id,
+                args.split or "train",
+                test_fraction=args.test_fraction,
+            )
     except (FormatError, ImportError) as exc:
         log.error("%s", exc)
         return 1

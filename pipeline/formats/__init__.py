@@ -308,6 +308,9 @@ class ImportedVideo:
         labels table, or ``None`` (no behaviour annotation).
     fps
         Frame rate to record in the YAML (``None``: read from the container).
+    frames
+        ``(start, stop)``: the video is only these frames of the file (the project's
+        ``frames``); ``None``: all of it.
     """
 
     id: str
@@ -317,6 +320,7 @@ class ImportedVideo:
     keypoints: pa.Table | None = None
     labels: pa.Table | None = None
     fps: float | None = None
+    frames: tuple[int, int] | None = None
 
 
 def _yaml_path(path: Path, base: Path) -> str:
@@ -388,6 +392,8 @@ def write_project(
 
     for v in videos:
         entry: dict[str, Any] = {"id": v.id, "path": _yaml_path(v.path, out), "split": v.split}
+        if v.frames is not None:
+            entry["frames"] = [int(v.frames[0]), int(v.frames[1])]
         if v.fps is not None:
             entry["fps"] = float(v.fps)
         if v.labels is not None:
@@ -458,6 +464,7 @@ def import_pose(
     stages: dict | None,
     kind: str,
     source: str | None = None,
+    test_fraction: float | None = None,
 ) -> Path:
     """Write one video with ``pose`` as its ground truth into a project (SLEAP and DLC imports).
 
@@ -481,6 +488,11 @@ def import_pose(
         Format name for the YAML header comment.
     source
         What to record in ``sources.csv`` (default: the absolute path of ``src``).
+    test_fraction
+        Cut the video in two instead (``split`` is then ignored): ``<id>_train``, its first
+        frames, and ``<id>_test``, the last ``test_fraction`` of them, as frame ranges of the
+        same file (nothing re-encoded). The keypoint regression is fitted on train videos and
+        scored on test videos, so this makes one labelled video a scorable project.
 
     Returns
     -------
@@ -497,15 +509,41 @@ def import_pose(
         raise FormatError(
             f"video id {video_id!r} is not safe ([A-Za-z0-9._-], not starting with '.')"
         )
-    item = ImportedVideo(
-        id=vid,
-        path=video,
-        split=split,
-        source=source or str(src.resolve()),
-        keypoints=pose.keypoints_table(vid),
-    )
     header = [
         f"{kind} {src.name}: agents 1..{pose.n_agents} = {', '.join(pose.agent_names)}; "
         f"keypoints {', '.join(pose.keypoint_names)}."
     ]
-    return write_project(out_dir, [item], agents=pose.n_agents, stages=stages, header=header)
+    src_text = source or str(src.resolve())
+    if test_fraction is None:
+        item = ImportedVideo(vid, video, split, src_text, keypoints=pose.keypoints_table(vid))
+        return write_project(out_dir, [item], agents=pose.n_agents, stages=stages, header=header)
+    if not 0 < test_fraction < 1:
+        raise FormatError(f"test fraction must be between 0 and 1, got {test_fraction}")
+    from pipeline.video import probe
+
+    n = probe(video).n_frames
+    cut = round(n * (1 - test_fraction))
+    if not 0 < cut < n:
+        raise FormatError(
+            f"{video}: {n} frames cannot be cut into train and test parts at {test_fraction}"
+        )
+    items = []
+    for part, (a, b) in (("train", (0, cut)), ("test", (cut, n))):
+        sel = (pose.frames >= a) & (pose.frames < b)
+        clip = Pose(
+            pose.xy[sel],
+            list(pose.keypoint_names),
+            list(pose.agent_names),
+            pose.frames[sel] - a,
+            None if pose.scores is None else pose.scores[sel],
+        )
+        pid = f"{vid}_{part}"
+        items.append(
+            ImportedVideo(
+                pid, video, part, src_text, keypoints=clip.keypoints_table(pid), frames=(a, b)
+            )
+        )
+    header.append(
+        f"Frames 0..{cut - 1} of {video.name} are {vid}_train, {cut}..{n - 1} {vid}_test (scored)."
+    )
+    return write_project(out_dir, items, agents=pose.n_agents, stages=stages, header=header)

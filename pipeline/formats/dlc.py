@@ -185,6 +185,7 @@ def import_dlc(
     video_id: str | None = None,
     split: str = "train",
     stages: dict | None = None,
+    test_fraction: float | None = None,
 ) -> Path:
     """Import a DeepLabCut file's keypoints as the ground truth of one video of a project.
 
@@ -202,6 +203,8 @@ def import_dlc(
         ``train`` or ``test``.
     stages
         Stage settings for a new project.
+    test_fraction
+        Cut the video into a train and a test part (see :func:`pipeline.formats.import_pose`).
 
     Returns
     -------
@@ -209,4 +212,14 @@ def import_dlc(
         The ``project.yaml``.
     """
     pose = read_dlc(src)
-    return import_pose(pose, Path(src), video, out_dir, video_id, split, stages, "DeepLabCut")
+    return import_pose(
+        pose,
+        Path(src),
+        video,
+        out_dir,
+        video_id,
+        split,
+        stages,
+        "DeepLabCut",
+        test_fraction=test_fraction,
+    )

@@ -269,6 +269,7 @@ def import_sleap(
     split: str = "train",
     agents: int | None = None,
     stages: dict | None = None,
+    test_fraction: float | None = None,
 ) -> Path:
     """Import a SLEAP file's keypoints as the ground truth of one video of a project.
 
@@ -288,6 +289,8 @@ def import_sleap(
         Number of tracks to keep (default: see the module docstring).
     stages
         Stage settings for a new project.
+    test_fraction
+        Cut the video into a train and a test part (see :func:`pipeline.formats.import_pose`).
 
     Returns
     -------
@@ -296,4 +299,6 @@ def import_sleap(
     """
     src = require_file(src, "SLEAP file")
     pose = select_tracks(read_sleap(src), agents, str(src))
-    return import_pose(pose, src, video, out_dir, video_id, split, stages, "SLEAP")
+    return import_pose(
+        pose, src, video, out_dir, video_id, split, stages, "SLEAP", test_fraction=test_fraction
+    )

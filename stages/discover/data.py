@@ -32,7 +32,7 @@ import torch
 
 from pipeline.masks import iter_masks
 from pipeline.progress import progress
-from pipeline.video import iter_frames, probe
+from pipeline.video import Clip, iter_frames, probe
 from stages.discover.geometry import Pose, agent_crop, letterbox_image, mask_pose, warp_labels
 
 log = logging.getLogger(__name__)
@@ -47,7 +47,7 @@ class VideoSource:
     """One training video, its masks file and (for ``align: heading``) its tracks file."""
 
     video_id: str
-    video: Path
+    video: Path | Clip
     masks: Path
     tracks: Path | None = None
 

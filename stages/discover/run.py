@@ -63,7 +63,7 @@ def run(ctx: StageContext) -> None:
             raise ArtifactError(f"{masks}: masks of train video {v.id!r} are missing (run segment)")
         heading = cfg.input == "crop" and cfg.align == "heading"
         tracks = ctx.upstream_path("segment", "tracks", v.id) if heading else None
-        sources.append(VideoSource(v.id, v.path, masks, tracks))
+        sources.append(VideoSource(v.id, v.source, masks, tracks))
     # Each rank memory-maps its own copy of an oversized cache: one rank must never truncate
     # or delete a file that another has mapped.
     cache_dir = ctx.out_dir / ("cache" if ctx.is_main else f"cache.rank{ctx.dist.rank}")

@@ -185,7 +185,7 @@ def run(ctx: StageContext) -> None:
     n_agents = ctx.project.agents
     t0 = time.perf_counter()
     n_frames = video_frames(ctx.upstream_path("segment", "masks"))
-    fps = video.fps if video.fps is not None else probe(video.path).fps
+    fps = video.fps if video.fps is not None else probe(video.source).fps
     if cfg.source == "gt":
         if video.keypoints_gt is None:
             raise KeypointsGTError(

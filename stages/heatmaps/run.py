@@ -225,13 +225,13 @@ def run(ctx: StageContext) -> None:
     dtype = autocast_dtype(cfg.precision, ctx.device)
     model, model_config = load_model(ctx.upstream_path("discover", "model"), ctx.device)
     model = prepare_model(model, ctx.device, cfg)
-    info = probe(video.path, video.fps)
+    info = probe(video.source, video.fps)
     tracks = None
     if model_config.get("input") == "crop" and model_config.get("align") == "heading":
         # The heading's sign comes from the motion over the whole track, not one label map.
         tracks = tracks_by_frame(ctx.read_table("segment", "tracks"), n_agents)
     batches = prefetched(
-        paired_batches(video.path, ctx.upstream_path("segment", "masks"), cfg.batch_size),
+        paired_batches(video.source, ctx.upstream_path("segment", "masks"), cfg.batch_size),
         cfg.prefetch,
     )
     n_batches = -(-info.n_frames // cfg.batch_size) if info.n_frames > 0 else None

@@ -37,7 +37,7 @@ def run(ctx: StageContext) -> None:
     t0 = time.perf_counter()
     if config.method == "background":
         info = segment_video(
-            ctx.video.path,
+            ctx.video.source,
             ctx.video.id,
             ctx.project.agents,
             config,
@@ -52,7 +52,7 @@ def run(ctx: StageContext) -> None:
         info = import_masks(
             config.method,
             config.source_path(ctx.project, ctx.video),
-            ctx.video.path,
+            ctx.video.source,
             ctx.video.id,
             ctx.project.agents,
             config,

@@ -5,6 +5,7 @@ import pytest
 import yaml
 
 from pipeline.config import ProjectError, config_from_dict, load_project
+from pipeline.video import Clip
 from tests.conftest import write_project
 from tests.pipeline.toy_stages import TOY_STAGES
 
@@ -27,6 +28,15 @@ def test_valid_project_resolves_paths(toy_project):
     assert p.workdir == (toy_project.parent / "work").resolve()
     assert p.videos[0].path.is_absolute() and p.videos[0].path.exists()
     assert [v.id for v in p.split("test")] == ["b"]
+    assert p.videos[0].frames is None and p.videos[0].source == p.videos[0].path
+
+
+def test_frame_range_makes_a_clip(toy_project):
+    edit(toy_project, lambda d: d["videos"][0].update(frames=[100, None]))
+    edit(toy_project, lambda d: d["videos"][1].update(frames=[0, 2400]))
+    a, b, _ = load(toy_project).videos
+    assert a.frames == (100, None) and a.source == Clip(a.path, 100, None)
+    assert b.source == Clip(b.path, 0, 2400)
 
 
 @pytest.mark.parametrize(
@@ -58,6 +68,10 @@ def test_valid_project_resolves_paths(toy_project):
         (lambda d: d.update(stages={"nosuch": {}}), "stages: unknown key 'nosuch'"),
         (lambda d: d.update(device="tpu"), "device: must be one of"),
         (lambda d: d.update(videos=[]), "videos: expected a non-empty list"),
+        (lambda d: d["videos"][0].update(frames=[5]), "videos[0] (id 'a').frames: expected"),
+        (lambda d: d["videos"][0].update(frames=[-1, 4]), "frames: expected [start, stop]"),
+        (lambda d: d["videos"][0].update(frames=[1.5, 4]), "frames: expected [start, stop]"),
+        (lambda d: d["videos"][0].update(frames=[9, 4]), "stop (4) must be greater"),
     ],
 )
 def test_bad_projects_name_file_and_key(toy_project, mutate, message):

@@ -86,6 +86,21 @@ def test_changed_input_and_changed_upstream_artifact(toy_project):
     assert any("modified" in x for s in r.status_table() if s.stage == "count" for x in s.reasons)
 
 
+def test_frame_range_and_fps_of_a_video_are_inputs(toy_project):
+    runner(toy_project).run()
+    data = yaml.safe_load(toy_project.read_text())
+    data["videos"][0]["frames"] = [0, 2]
+    data["videos"][1]["fps"] = 25.0
+    toy_project.write_text(yaml.safe_dump(data))
+    r = runner(toy_project)
+    st = states(r)
+    assert st[("count", "a")] == "stale" and st[("count", "b")] == "stale"
+    assert st[("count", "c")] == "fresh"
+    reasons = {(s.stage, s.video): s.reasons for s in r.status_table()}
+    assert reasons[("count", "a")] == ["upstream changed: frames:a"]
+    assert reasons[("count", "b")] == ["upstream changed: fps:b"]
+
+
 def test_stage_option_reruns_only_that_stage(toy_project):
     runner(toy_project).run()
     assert ran(runner(toy_project).run(stage="double")) == [

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.video import (
+    Clip,
     VideoError,
     count_frames,
     iter_frames,
@@ -84,6 +85,40 @@ def test_count_and_sample(avi, folder):
         assert s.shape == (5, H, W)
         means = [m.mean() for m in s]
         assert means == sorted(means)  # spread in order over the video
+
+
+def _index(img: np.ndarray) -> int:
+    """The frame index that :func:`_frame` wrote into an RGB image."""
+    return int(round(img[:, W // 2 :, 2].mean() / 8))
+
+
+@pytest.mark.parametrize("source", ["avi", "folder"])
+def test_a_clip_is_a_video_of_its_own(source, request):
+    path = request.getfixturevalue(source)
+    clip = Clip(path, 10, 22)
+    assert probe(clip).n_frames == 12 and count_frames(clip) == 12
+    frames = list(iter_frames(clip))
+    assert [i for i, _ in frames] == list(range(12))
+    assert [_index(img) for _, img in frames] == list(range(10, 22))
+    # start / stop count from the clip's first frame and never leave it
+    assert [i for i, _ in iter_frames(clip, start=3, stop=50)] == list(range(3, 12))
+    assert [_index(f) for f in read_frames(clip, [11, 0])] == [21, 10]
+    with pytest.raises(VideoError, match="not found"):
+        read_frames(clip, [12])
+    means = [m.mean() for m in sample_frames(clip, 4)]
+    whole = [m.mean() for m in sample_frames(path, N)]
+    assert means == sorted(means) and whole[10] <= means[0] and means[-1] <= whole[21]
+    open_end = Clip(path, 25)
+    assert probe(open_end).n_frames == 5 == len(list(iter_frames(open_end)))
+
+
+def test_bad_clips(avi):
+    with pytest.raises(VideoError, match="starts at frame 40.*30 frames"):
+        probe(Clip(avi, 40, 50))
+    with pytest.raises(ValueError, match="bad frame range"):
+        Clip(avi, 5, 5)
+    assert probe(Clip(avi, 20, 100)).n_frames == 10  # a range past the end stops at the end
+    assert "frames 20:100" in str(Clip(avi, 20, 100))
 
 
 def test_corrupt_file_names_last_good_frame(avi, tmp_path, caplog):

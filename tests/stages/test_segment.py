@@ -136,6 +136,20 @@ def test_pass_by_masks_and_identities(pass_by):
     assert manifest["info"]["frames"] == len(labels)
 
 
+def test_frame_range_of_a_video_is_segmented_as_its_own_video(pass_by, tmp_path):
+    root, labels, _, _, _ = pass_by
+    start, stop = 6, 30
+    gt = tmp_path / "gt.masks.parquet"
+    pq.write_table(masks_table("v", list(range(stop - start)), list(labels[start:stop])), gt)
+    project = write_project(tmp_path, {"v": root / "frames"}, v={"frames": [start, stop]})
+    manifest, out = run_segment(project)
+    assert manifest["info"]["frames"] == stop - start
+    frames, _ = read_masks(out / "v.masks.parquet")
+    assert list(frames) == list(range(stop - start))  # frame 0 is the file's frame 6
+    m = mask_metrics(out / "v.masks.parquet", gt, 2)
+    assert min(m.iou.values()) >= 0.9, m.iou
+
+
 def test_tracks_measure_the_masks(pass_by):
     _, _, _, _, out = pass_by
     df = pq.read_table(out / "v.tracks.parquet").to_pandas()

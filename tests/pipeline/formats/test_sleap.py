@@ -145,6 +145,33 @@ def test_import_sleap_project(tmp_path, mp4):
     assert main(["import", "sleap", str(src), "--out", str(out)]) == 2  # --video missing
 
 
+def test_import_sleap_with_a_test_fraction_cuts_frame_ranges(tmp_path, mp4):
+    from pipeline.config import load_project
+    from pipeline.video import iter_frames, probe
+
+    n = probe(mp4).n_frames
+    xy = _xy(n_frames=n)
+    src = write_sleap_analysis(tmp_path / "clip.analysis.h5", xy, NODES, ["track_0", "track_1"])
+    out = tmp_path / "proj"
+    argv = ["import", "sleap", str(src), "--video", str(mp4), "--out", str(out)]
+    assert main([*argv, "--test-fraction", "0.25"]) == 0
+    cut = round(0.75 * n)
+    videos = yaml.safe_load((out / "project.yaml").read_text())["videos"]
+    assert [(v["id"], v["split"], v["frames"]) for v in videos] == [
+        ("clip_train", "train", [0, cut]),
+        ("clip_test", "test", [cut, n]),
+    ]
+    test = load_project(out / "project.yaml").video("clip_test")
+    assert probe(test.source).n_frames == n - cut
+    assert sum(1 for _ in iter_frames(test.source)) == n - cut
+    gt = pd.read_parquet(out / "gt" / "clip_test.keypoints.parquet")
+    assert sorted(gt.frame.unique()) == list(range(n - cut))  # renumbered from the cut
+    row = gt[(gt.frame == 0) & (gt.agent == 1) & (gt.keypoint == "head")].iloc[0]
+    assert row.x == pytest.approx(xy[cut, 0, 0, 0], abs=1e-4)
+    assert main([*argv, "--test-fraction", "1.5"]) == 1
+    assert main([*argv, "--test-fraction", "0.2", "--split", "test"]) == 2
+
+
 def test_write_analysis_h5_matches_sleap_layout(tmp_path):
     xy = _xy(n_frames=5)
     scores = np.random.default_rng(4).uniform(0, 1, xy.shape[:3])
