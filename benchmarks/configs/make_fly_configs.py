@@ -3,39 +3,30 @@
     python benchmarks/configs/make_fly_configs.py [--data /work/shared/data/flies]
 
 For each video (``fly_pair_3000``: 3000 frames, 1024x1024, 2 flies, SLEAP analysis HDF5;
-``centered_pair``: 1100 frames, 384x384, 2 flies, SLEAP ``.slp``) this
+``centered_pair``: 1100 frames, 384x384, 2 flies, SLEAP ``.slp``) this runs exactly what a user
+runs, ``bkind import sleap FILE --video VIDEO --out benchmarks/configs/<name> --test-fraction
+0.2``: the two identity tracks become the ground truth (the ``.slp`` file's fragment tracks are
+dropped) and the video becomes ``<name>_train`` (its first 80 % of frames) and ``<name>_test``
+(the rest), frame ranges of the same file, because the keypoint regression is fitted on train
+videos and scored on test videos. Two project files are written: ``project.yaml``
+(B-KinD-multi, per-agent masking) and ``bkind.yaml`` (the single-agent B-KinD baseline,
+``masking: none``), with the paper's Fly vs. Fly keypoint count and frame gap (K=10, gap 3), the
+default (CPU-sized) input resolution, and a stated CPU budget of 600 steps (3 x 200). Then::
 
-1. reads the SLEAP keypoints as ``bkind import sleap`` does (the two identity tracks; the
-   ``.slp`` file's fragment tracks are dropped),
-2. cuts the video into a train clip (the first 80 % of the frames) and a test clip (the rest),
-   because the keypoint regression is fitted on train videos and scored on test videos,
-3. imports each clip with its slice of the keypoints (frames renumbered from 0) into
-   ``benchmarks/configs/<name>/``, and writes two project files there: ``project.yaml``
-   (B-KinD-multi, per-agent masking) and ``bkind.yaml`` (the single-agent B-KinD baseline,
-   ``masking: none``), with the paper's Fly vs. Fly discovery settings (K=10, frame gap 3,
-   256 px) and separate work directories.
+    python benchmarks/paper_protocol.py benchmarks/configs/fly_pair_3000/project.yaml --no-classify
 
-The clips (``clips/``, re-encoded MP4) and the work directories are not committed; the
-ground-truth tables and the YAML files are. Then::
-
-    bkind run benchmarks/configs/fly_pair_3000/project.yaml
-    bkind run benchmarks/configs/fly_pair_3000/bkind.yaml
-
-and read ``regression_pct_mse``-type rows of ``runs/*/evaluate/metrics.parquet`` (or run
-``python benchmarks/flies.py`` which does both and prints the table).
+runs both and prints their ``pct_mse/keypoints`` next to the mask-centroid baseline.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import os
 from pathlib import Path
 
 import yaml
 
-from pipeline.formats import Pose, import_pose
-from pipeline.formats.sleap import read_sleap, select_tracks
+from pipeline.formats.sleap import import_sleap
 from pipeline.store import atomic_path
 
 log = logging.getLogger("make_fly_configs")
@@ -45,68 +36,27 @@ DATASETS = {
     "fly_pair_3000": ("fly_pair_3000.analysis.h5", "fly_pair_3000.mp4"),
     "centered_pair": ("centered_pair_predictions.slp", "centered_pair_low_quality.mp4"),
 }
-TRAIN_FRACTION = 0.8
-FLY_DISCOVER = {"keypoints": 10, "frame_gap": 3, "image_size": 256}
-
-
-def cut_clip(video: Path, start: int, stop: int, out: Path) -> Path:
-    """Re-encode frames ``start <= i < stop`` of ``video`` into the MP4 ``out`` (atomically)."""
-    import cv2
-
-    from pipeline.video import iter_frames, probe
-
-    info = probe(video)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out) as tmp:
-        work = tmp.with_name(tmp.name + ".mp4")  # OpenCV needs the real suffix
-        writer = cv2.VideoWriter(
-            str(work), cv2.VideoWriter_fourcc(*"mp4v"), info.fps, (info.width, info.height)
-        )
-        try:
-            for _, img in iter_frames(video, start, stop):
-                writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-        finally:
-            writer.release()
-        os.replace(work, tmp)
-    return out
+TEST_FRACTION = 0.2
+# K and frame gap as in the paper's Fly vs. Fly runs; 600 steps is the CPU budget of the
+# issue-10 benchmark (add image_size: 256 and backbone: resnet50 for the paper's GPU setting).
+FLY_DISCOVER = {"keypoints": 10, "frame_gap": 3, "epochs": 3, "steps_per_epoch": 200}
 
 
 def make(name: str, data: Path) -> Path:
     """Write ``benchmarks/configs/<name>/`` (see the module docstring); return its folder."""
-    from pipeline.video import probe
-
     src_name, video_name = DATASETS[name]
-    src, video = data / src_name, data / video_name
-    pose = select_tracks(read_sleap(src), None, str(src))
-    n = min(probe(video).n_frames, pose.n_frames)
-    cut = round(n * TRAIN_FRACTION)
     out = HERE / name
     (out / "project.yaml").unlink(missing_ok=True)
-    for split, (a, b) in (("train", (0, cut)), ("test", (cut, n))):
-        clip = cut_clip(video, a, b, out / "clips" / f"{name}_{split}.mp4")
-        part = Pose(
-            pose.xy[a:b],
-            list(pose.keypoint_names),
-            list(pose.agent_names),
-            None,
-            None if pose.scores is None else pose.scores[a:b],
-        )
-        import_pose(
-            part,
-            src,
-            clip,
-            out,
-            f"{name}_{split}",
-            split,
-            {"discover": dict(FLY_DISCOVER)},
-            "SLEAP",
-        )
-        log.info("%s %s: frames %d..%d of %s", name, split, a, b - 1, video.name)
+    import_sleap(
+        data / src_name,
+        data / video_name,
+        out,
+        video_id=name,
+        stages={"discover": dict(FLY_DISCOVER)},
+        test_fraction=TEST_FRACTION,
+    )
     text = (out / "project.yaml").read_text()
     header = "".join(line + "\n" for line in text.splitlines() if line.startswith("#"))
-    header += (
-        f"# Frames 0..{cut - 1} of {video.name} are the train clip, {cut}..{n - 1} the test clip.\n"
-    )
     doc = yaml.safe_load(text)
     for variant, masking, path in (
         ("bkind-multi", "per_agent", out / "project.yaml"),
