@@ -415,10 +415,11 @@ def evaluate_video(name: str, args, results: list, parts: dict, consist: dict) -
     w, h, nodes = data["width"], data["height"], data["nodes"]
     clips = data["clips"]
     seg_cfg = segment_full_video(name, root, {"method": "background"}, data)
+    recipe = {**RECIPE, **args.recipe}
     variants = {
-        "bkind_multi": dict(RECIPE),
+        "bkind_multi": recipe,
         "bkind": dict(BKIND),
-        "untrained": {**RECIPE, "lr": 1e-9},
+        "untrained": {**recipe, "lr": 1e-9},
     }
     for v in variants.values():
         v.update(
@@ -431,7 +432,7 @@ def evaluate_video(name: str, args, results: list, parts: dict, consist: dict) -
     for vname, dcfg in variants.items():
         if args.only and vname not in args.only:
             continue
-        pdir = root / name / vname
+        pdir = root / name / (vname + args.tag)
         proj_path = write_project(pdir, data, dcfg, seg_cfg)
         project, cpu[vname] = run_pipeline(proj_path, seg_cache)
         seg_cache = project.workdir / "segment"
@@ -505,7 +506,11 @@ def evaluate_video(name: str, args, results: list, parts: dict, consist: dict) -
     for vname, hv in heat.items():
         consist[(name, vname)] = consistency(hv["test"][test["first"] :], gts["test"], nodes)
         overlay(
-            args.docs / f"real_flies_{name}_{vname}.png", Path(test["path"]), show, hv["test"], zoom
+            args.docs / f"real_flies_{name}_{vname}{args.tag}.png",
+            Path(test["path"]),
+            show,
+            hv["test"],
+            zoom,
         )
     # Head/tail sign of the segment tracks' heading against the GT thorax->head direction.
     g = gts["test"]
@@ -550,7 +555,8 @@ def markdown(results, parts, consist, args, wall) -> str:
         f"{BKIND['batch_size']}), seed {args.seed}.",
         "Protocol: first 80% of the frames train, last 20% test; linear regression without bias "
         "from all agents' keypoints (x/W, y/H) to both flies' SLEAP keypoints.",
-        f"`bkind_multi` settings: `{json.dumps(RECIPE)}`.",
+        f"`bkind_multi` settings: `{json.dumps({**RECIPE, **args.recipe})}`"
+        + (f" (changed from the recipe: `{json.dumps(args.recipe)}`)." if args.recipe else "."),
         f"`bkind` settings: `{json.dumps(BKIND)}`.",
         "`untrained`: the `bkind_multi` settings with `lr` 1e-9 (a control: random weights, "
         "BatchNorm statistics calibrated over the same steps).",
@@ -605,7 +611,7 @@ def markdown(results, parts, consist, args, wall) -> str:
                     f"| {row.agent} | {row.keypoint} | {row.node} | {row.share:.2f} | "
                     f"{row.median_px:.1f} | {row.spread_px:.1f} |"
                 )
-            lines += ["", f"![{video} {k}](../../docs/real_flies_{video}_{k}.png)", ""]
+            lines += ["", f"![{video} {k}](../../docs/real_flies_{video}_{k}{args.tag}.png)", ""]
     return "\n".join(lines) + "\n"
 
 
@@ -620,7 +626,25 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument(
+        "--set",
+        dest="recipe",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change one discover setting of the bkind_multi recipe (YAML value), e.g. isolate=true",
+    )
+    ap.add_argument(
+        "--tag", default="", help="suffix of the work folders and overlay names of this variant"
+    )
     args = ap.parse_args()
+    recipe = {}
+    for item in args.recipe:
+        key, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"--set {item!r}: expected KEY=VALUE")
+        recipe[key] = yaml.safe_load(value)
+    args.recipe = recipe
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     torch.set_num_threads(args.threads)
     t0 = time.time()

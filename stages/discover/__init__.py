@@ -130,6 +130,12 @@ class DiscoverConfig:
         reconstruction target, as in the issue-10 prototype; ``own`` cuts each frame around
         the agent's own pose at that time (the motion is cancelled, only the pose change
         remains). Inference always uses each frame's own window.
+    isolate
+        Crop mode: paint the other agents' pixels in each crop with the crop's background
+        (median of its pixels outside every mask), in training and inference alike, so a
+        neighbouring animal neither feeds the encoder nor moves the reconstruction target.
+        In the issue-10 prototype this took the learned keypoints from 23% to 48% below the
+        mask-centroid %-MSE on the courting pair (centered_pair).
     frame_gap
         T of the frame pairs (t, t+T); a list trains on several gaps.
     frame_stride
@@ -224,6 +230,7 @@ class DiscoverConfig:
     crop_scale: float = 0.85
     align: Literal["none", "major_axis", "heading"] = "heading"
     crop_window: Literal["same", "own"] = "same"
+    isolate: bool = False
     frame_gap: int | tuple[int, ...] = 6
     frame_stride: int = 1
 

@@ -262,7 +262,7 @@ def build_training_data(
             if crop:
                 for a, wf, r in by_frame.get((vi, f), []):
                     images[r], labels[r], _ = agent_crop(
-                        img, lab, a, poses[(wf, a)], crop_size, size, cfg.align
+                        img, lab, a, poses[(wf, a)], crop_size, size, cfg.align, cfg.isolate
                     )
             else:
                 r = row[(vi, f, 0, f)]

@@ -200,6 +200,9 @@ def mask_pose(mask: np.ndarray) -> Pose | None:
     return Pose(float(cx), float(cy), float(theta), radius)
 
 
+_KERNEL3 = np.ones((3, 3), np.uint8)
+
+
 def agent_crop(
     frame: np.ndarray,
     labels: np.ndarray,
@@ -208,14 +211,25 @@ def agent_crop(
     crop_size: float,
     out_size: int,
     align: str,
+    isolate: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, Affine]:
     """Crop one agent: image, its own 0/1 mask (other agents excluded) and the frame->crop map.
 
     The window is centred on ``pose``'s centroid and turned by :func:`crop_angle` (``heading``:
     the agent faces +x); ``labels`` may be of another frame than ``pose`` (the training pairs
-    of ``crop_window: same`` cut frame t+T with the window of frame t).
+    of ``crop_window: same`` cut frame t+T with the window of frame t). ``isolate``: the other
+    agents' pixels take the median colour of the crop's background (pixels outside every
+    mask; black when there are none).
     """
     affine = crop_affine(pose.cx, pose.cy, crop_angle(pose, align), crop_size, out_size)
     img = warp_image(frame, affine, out_size)
     own = warp_labels((labels == agent).astype(np.uint8), affine, out_size)
+    if isolate:
+        others = warp_labels(((labels > 0) & (labels != agent)).astype(np.uint8), affine, out_size)
+        # One pixel more: the blurred rim just outside a mask still shows the animal.
+        hide = cv2.dilate(others, _KERNEL3).astype(bool) & ~own.astype(bool)
+        if hide.any():
+            free = ~(hide | own.astype(bool))
+            fill = np.median(img[free], axis=0) if free.any() else np.zeros(img.shape[-1])
+            img[hide] = fill.astype(img.dtype)
     return img, own, affine

@@ -157,6 +157,7 @@ def predict(
                     float(config["crop_size"]),
                     size,
                     config["align"],
+                    bool(config.get("isolate", False)),  # models from before the option
                 )
                 jobs.append((i, a - 1, affine.inverse()))
                 crops.append(img)

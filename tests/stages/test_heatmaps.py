@@ -327,3 +327,40 @@ def video_size(video):
 
     info = probe(video.path)
     return info.width, info.height
+
+
+def test_a_frame_range_runs_through_segment_discover_and_heatmaps(tmp_path):
+    """A video that is a frame range of its file (crop mode, the default recipe)."""
+    import yaml
+
+    from evaluation.synth import SynthConfig, make_dataset
+    from pipeline.config import load_project
+    from pipeline.runner import Runner
+    from stages.discover import STAGE as DISCOVER
+    from stages.heatmaps import STAGE as HEATMAPS
+    from stages.segment import STAGE as SEGMENT
+
+    path = make_dataset(tmp_path, SynthConfig(frames=20, videos=2, width=96, height=64, seed=4))
+    data = yaml.safe_load(path.read_text())
+    data["device"] = "cpu"
+    data["videos"] = [dict(data["videos"][0], frames=[5, None])]
+    data["stages"] = {
+        "discover": {
+            "image_size": 32,
+            "keypoints": 3,
+            "epochs": 1,
+            "steps_per_epoch": 2,
+            "batch_size": 2,
+            "overlay_samples": 1,
+        },
+    }
+    path.write_text(yaml.safe_dump(data))
+    stages = [SEGMENT, DISCOVER, HEATMAPS]
+    project = load_project(path, stages=stages)
+    Runner(project, stages=stages).run()
+    vid = project.videos[0].id
+    df = pd.read_parquet(project.workdir / "heatmaps" / f"{vid}.parquet")
+    assert sorted(df["frame"].unique()) == list(range(15))  # the file's frames 5..19
+    tracks = pd.read_parquet(project.workdir / "segment" / f"{vid}.tracks.parquet")
+    assert tracks["frame"].max() == 14
+    assert Runner(load_project(path, stages=stages), stages=stages).run() == []

@@ -71,6 +71,24 @@ def test_crop_rotation_aligns_the_major_axis_and_round_trips(theta):
     assert np.allclose(affine.inverse().apply(affine.apply(pts)), pts, atol=1e-9)
 
 
+def test_isolate_paints_the_other_agent_with_the_background():
+    h = w = 120
+    labels = np.zeros((h, w), np.uint8)
+    cv2.ellipse(labels, (60, 60), (20, 6), 0, 0, 360, 1, -1)
+    cv2.ellipse(labels, (60, 75), (20, 6), 0, 0, 360, 2, -1)  # the neighbour, touching below
+    frame = np.full((h, w, 3), 30, np.uint8)
+    frame[labels == 1] = 220
+    frame[labels == 2] = 180
+    pose = mask_pose(labels == 1)
+    plain, own, _ = agent_crop(frame, labels, 1, pose, 80.0, 64, "major_axis")
+    iso, own_iso, _ = agent_crop(frame, labels, 1, pose, 80.0, 64, "major_axis", isolate=True)
+    assert (own == own_iso).all()
+    assert (plain == 180).all(-1).sum() > 50  # the neighbour shows in the plain crop ...
+    assert not (iso == 180).all(-1).any()  # ... and not in the isolated one
+    assert (iso[own == 1] == plain[own == 1]).all()  # the agent itself is untouched
+    assert np.isin(iso[own == 0], [30]).mean() > 0.9  # its place is background
+
+
 def test_warp_image_with_downscale_keeps_points_exact():
     h = w = 400
     frame = _blob(h, w, 250.0, 140.0, sigma=8.0)
