@@ -71,6 +71,7 @@ VIDEOS = {
     "fly_pair_3000": ("fly_pair_3000.mp4", "fly_pair_3000.analysis.h5", 25.0),
 }
 TRAIN_FRACTION = 0.8
+VAL_FIT = 0.75  # selection score: regression fitted on this share of the train frames
 
 # The recipe under test (issue-10 prototype, see benchmarks/results/real_flies.md): agent-centred
 # crops at 64 px rotated to the motion-resolved heading, both frames of a pair cut with the
@@ -485,6 +486,13 @@ def evaluate_video(name: str, args, results: list, parts: dict, consist: dict) -
             part_names,
             name=f"{name}/{key}",
         )
+        # The selection score: train frames only (fit on the first 75%, score the rest), so
+        # settings can be chosen without looking at the test frames.
+        xt, yt = inputs[key]["train"], to_matrix(gts["train"], w, h)
+        cut = int(VAL_FIT * len(xt))
+        val = keypoint_regression(
+            xt[:cut], yt[:cut], xt[cut:], yt[cut:], (w, h), part_names, name=f"{name}/{key}/val"
+        )
         base = r.pct_mse if key == "centroid" else base
         vcpu = cpu.get(key.split("+")[0])
         results.append(
@@ -492,6 +500,7 @@ def evaluate_video(name: str, args, results: list, parts: dict, consist: dict) -
                 video=name,
                 variant=key,
                 pct_mse=r.pct_mse,
+                val_pct_mse=val.pct_mse,
                 px=r.pixel_error,
                 vs_centroid=100 * (r.pct_mse / base - 1),
                 cpu_min=None if vcpu is None else vcpu / 60,
@@ -554,15 +563,17 @@ def markdown(results, parts, consist, args, wall) -> str:
         f"({args.epochs} epochs), crops batch {RECIPE['batch_size']} (B-KinD: frames batch "
         f"{BKIND['batch_size']}), seed {args.seed}.",
         "Protocol: first 80% of the frames train, last 20% test; linear regression without bias "
-        "from all agents' keypoints (x/W, y/H) to both flies' SLEAP keypoints.",
+        "from all agents' keypoints (x/W, y/H) to both flies' SLEAP keypoints. The val column, "
+        "for choosing settings, uses train frames only: the regression is fitted on the first "
+        f"{VAL_FIT:.0%} of them and scored on the rest.",
         f"`bkind_multi` settings: `{json.dumps({**RECIPE, **args.recipe})}`"
         + (f" (changed from the recipe: `{json.dumps(args.recipe)}`)." if args.recipe else "."),
         f"`bkind` settings: `{json.dumps(BKIND)}`.",
         "`untrained`: the `bkind_multi` settings with `lr` 1e-9 (a control: random weights, "
         "BatchNorm statistics calibrated over the same steps).",
         "",
-        "| video | variant | %-MSE | mean px error | vs centroids | CPU min (stages run: segment import, discover, heatmaps) |",
-        "|---|---|---|---|---|---|",
+        "| video | variant | %-MSE | mean px error | vs centroids | val %-MSE (train frames) | CPU min (stages run: segment import, discover, heatmaps) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in results:
         if r["variant"] == "_identity":
@@ -570,7 +581,7 @@ def markdown(results, parts, consist, args, wall) -> str:
         cm = "" if r["cpu_min"] is None else f"{r['cpu_min']:.1f}"
         lines.append(
             f"| {r['video']} | {r['variant']} | {r['pct_mse']:.4f} | {r['px']:.2f} | "
-            f"{r['vs_centroid']:+.0f}% | {cm} |"
+            f"{r['vs_centroid']:+.0f}% | {r['val_pct_mse']:.4f} | {cm} |"
         )
     ident = [r for r in results if r["variant"] == "_identity"]
     lines += [
