@@ -6,15 +6,15 @@ samples), the polarity is the sign of difference with the stronger tail, the thr
 Otsu's on the sampled differences (never below a noise floor), and the typical area of one
 animal is the median blob area in samples that show the expected number of separate blobs.
 
-Per frame, :meth:`BackgroundModel.blobs` thresholds the difference at full resolution, finds
-candidate regions on a coarse copy (connected components on a megapixel image cost more than
-everything else), and does the morphology and the exact components inside those regions only.
+Per frame, :meth:`BackgroundModel.detect` finds candidate regions from the seed pixels of a
+strided copy of the frame (whole-frame work on a megapixel image costs more than everything
+else), and computes the contrast, thresholds, morphology and exact components inside those
+regions only.
 """
 
 from __future__ import annotations
 
 import logging
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +27,7 @@ log = logging.getLogger(__name__)
 
 
 _KERNEL3_CROSS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
+_KERNEL3_RECT = np.ones((3, 3), np.uint8)
 
 
 class SegmentError(ValueError):
@@ -45,10 +46,8 @@ class Blob:
     cy: float = field(init=False)
 
     def __post_init__(self) -> None:
-        ys, xs = np.nonzero(self.mask)
-        self.area = int(len(xs))
-        self.cx = float(xs.mean()) + self.x0 if self.area else float("nan")
-        self.cy = float(ys.mean()) + self.y0 if self.area else float("nan")
+        self.area, cx, cy = area_centroid(self.mask)
+        self.cx, self.cy = cx + self.x0, cy + self.y0
 
     @property
     def x1(self) -> int:
@@ -57,6 +56,24 @@ class Blob:
     @property
     def y1(self) -> int:
         return self.y0 + self.mask.shape[0]
+
+
+def as_u8(mask: np.ndarray) -> np.ndarray:
+    """A boolean (or 0/1 uint8) mask as uint8 for OpenCV, without a copy where possible."""
+    return mask.view(np.uint8) if mask.dtype == bool else mask.astype(np.uint8, copy=False)
+
+
+def area_centroid(mask: np.ndarray) -> tuple[int, float, float]:
+    """Pixel count and mean column / row of a boolean mask (NaN centroid when empty).
+
+    From image moments, which cost a fraction of listing the pixels; the sums are exact
+    integers either way, so the centroid is the same.
+    """
+    m = cv2.moments(as_u8(mask), binaryImage=True)
+    area = int(m["m00"])
+    if area == 0:
+        return 0, float("nan"), float("nan")
+    return area, m["m10"] / area, m["m01"] / area
 
 
 def _disk(radius: int) -> np.ndarray | None:
@@ -115,6 +132,14 @@ class BackgroundModel:
         self._open = _disk(self.open_radius)
         self._close = _disk(self.close_radius)
         self._edge_kernel = _disk(2)
+        # For each nearby maximum l, the smallest contrast d with d >= edge_fraction * l
+        # (float32 products, as a direct comparison would use), capped at 255: a pixel
+        # is weak when its contrast is below it.
+        levels = np.arange(256, dtype=np.float32)
+        limit = np.float32(self.edge_fraction) * levels
+        self._weak_below = np.minimum(np.searchsorted(levels, limit, side="left"), 255).astype(
+            np.uint8
+        )
         # Candidate regions are found on a copy about 128 px across.
         self._scale = max(1, min(self.height, self.width) // 128)
         # Gain is measured on a regular grid of about 2000 pixels: a strided view is much
@@ -124,6 +149,14 @@ class BackgroundModel:
         if self.background is not None:
             sy, sx = self._gain_step
             self._bg_grid = self.background[::sy, ::sx].astype(np.float32) + 1.0
+        # Candidates come from every ``scale``-th pixel of every ``scale``-th row.
+        self._coarse_step = c = self._scale
+        self._bg_coarse = None
+        if self.background is not None:
+            self._bg_coarse = np.ascontiguousarray(self.background[::c, ::c])
+        self._roi_coarse = None
+        if self.roi is not None:
+            self._roi_coarse = (self.roi[::c, ::c] > 0).astype(np.uint8)
 
     @property
     def min_area(self) -> float:
@@ -156,13 +189,7 @@ class BackgroundModel:
         """Animal-minus-background contrast (uint8, 0 where the pixel is like the background)."""
         if self.background is None:
             raise SegmentError("difference(): the mog2 model has no fixed background image")
-        bg = self.background
-        g = self.gain(gray)
-        if abs(g - 1.0) > 0.004:
-            bg = cv2.convertScaleAbs(bg, alpha=g)
-        if self.polarity == "light-on-dark":
-            return cv2.subtract(gray, bg)
-        return cv2.subtract(bg, gray)
+        return self._contrast(gray, self.background, self.gain(gray))
 
     def _check(self, gray: np.ndarray) -> None:
         if gray.shape != (self.height, self.width):
@@ -171,24 +198,81 @@ class BackgroundModel:
                 f"{self.width}x{self.height}"
             )
 
-    def foreground(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """Seed (high) and grow (low) binary masks (0/255 uint8) in the ROI, and the contrast."""
+    def _contrast(self, gray: np.ndarray, bg: np.ndarray, gain: float) -> np.ndarray:
+        """:meth:`difference` of ``gray`` against ``bg`` (the background or a crop of it)."""
+        if abs(gain - 1.0) > 0.004:
+            bg = cv2.convertScaleAbs(bg, alpha=gain)
+        if self.polarity == "light-on-dark":
+            return cv2.subtract(gray, bg)
+        return cv2.subtract(bg, gray)
+
+    def _mog2_seeds(self, gray: np.ndarray) -> np.ndarray:
+        high = cv2.threshold(self.mog2.apply(gray), 127, 255, cv2.THRESH_BINARY)[1]
+        return high if self.roi is None else cv2.bitwise_and(high, self.roi)
+
+    def detect(self, gray: np.ndarray) -> tuple[list[Blob], FrameForeground]:
+        """Foreground blobs of one grayscale frame, and its seed pixels (see the class docstring).
+
+        Candidate regions are found on a strided copy of the frame; the contrast, thresholds
+        and morphology are computed inside those regions only.
+        """
         self._check(gray)
         if self.mog2 is not None:
-            fg = self.mog2.apply(gray)
-            high = cv2.threshold(fg, 127, 255, cv2.THRESH_BINARY)[1]
-            low, diff = high, None
+            fg = FrameForeground(self, gray, 1.0, self._mog2_seeds(gray))
+            boxes = self._candidates(fg.high)
         else:
-            diff = self.difference(gray)
-            high = cv2.threshold(diff, self.threshold, 255, cv2.THRESH_BINARY)[1]
-            low_t = self.threshold if self.low_threshold is None else self.low_threshold
-            low = high
-            if low_t < self.threshold:
-                low = cv2.threshold(diff, low_t, 255, cv2.THRESH_BINARY)[1]
-        if self.roi is not None:
-            high = cv2.bitwise_and(high, self.roi)
-            low = cv2.bitwise_and(low, self.roi)
-        return high, low, diff
+            fg = FrameForeground(self, gray, self.gain(gray), None)
+            boxes = self._coarse_candidates(gray, fg.gain)
+        out = []
+        min_area = self.min_area
+        for x0, y0, x1, y1 in boxes:
+            high, low, diff = fg.crop(x0, y0, x1, y1)
+            # Components without OpenCV's statistics, which cost several times the labelling.
+            n, lab = cv2.connectedComponents(self._grow(high, low, diff), connectivity=8)
+            if n < 2:
+                continue
+            areas = np.bincount(lab.ravel(), minlength=n)
+            for k in np.flatnonzero(areas[1:] >= min_area) + 1:
+                bx, by, bw, bh = cv2.boundingRect((lab == k).view(np.uint8))
+                out.append(Blob(x0 + bx, y0 + by, lab[by : by + bh, bx : bx + bw] == k))
+        return out, fg
+
+    def blobs(self, gray: np.ndarray) -> list[Blob]:
+        """Foreground blobs of one grayscale frame."""
+        return self.detect(gray)[0]
+
+    def _coarse_candidates(self, gray: np.ndarray, gain: float) -> list[list[int]]:
+        """Candidate regions from the seed pixels of a strided copy of the frame.
+
+        Every ``scale``-th pixel of every ``scale``-th row stands for its cell; a 3x3 dilation
+        joins the sampled seeds of one animal, and a component must hold about a quarter of
+        the smallest animal's seed area (sampled seeds times the cell area) to count.
+        """
+        c = self._coarse_step
+        diff = self._contrast(gray[::c, ::c], self._bg_coarse, gain)
+        seeds = cv2.threshold(diff, self.threshold, 1, cv2.THRESH_BINARY)[1]
+        if self._roi_coarse is not None:
+            seeds = cv2.bitwise_and(seeds, self._roi_coarse)
+        where = np.flatnonzero(seeds)
+        if len(where) == 0:
+            return []
+        n, lab = cv2.connectedComponents(cv2.dilate(seeds, _KERNEL3_RECT), connectivity=8)
+        seed_px = np.bincount(lab.ravel()[where], minlength=n) * (c * c)
+        m = self.margin
+        boxes = []
+        for k in np.flatnonzero(seed_px[1:] >= 0.25 * self.min_area) + 1:
+            x, y, w, h = cv2.boundingRect((lab == k).view(np.uint8))
+            # The dilated box is a cell larger than the sampled seeds' on each side (inside
+            # the frame), and the seeds of a sampled cell reach up to a cell beyond it.
+            boxes.append(
+                [
+                    max(0, x * c - m),
+                    max(0, y * c - m),
+                    min(self.width, (x + w) * c + m),
+                    min(self.height, (y + h) * c + m),
+                ]
+            )
+        return _merge_boxes(boxes)
 
     def _candidates(self, high: np.ndarray) -> list[list[int]]:
         s = self._scale
@@ -231,60 +315,75 @@ class BackgroundModel:
         else:
             # Keep the components of the low mask that contain a seed pixel.
             n, lab = cv2.connectedComponents(cv2.bitwise_or(low, seeds), connectivity=8)
-            keep = np.zeros(n, bool)
-            keep[np.unique(lab[seeds > 0])] = True
-            keep[0] = False
-            fg = np.where(keep[lab], 255, 0).astype(np.uint8)
+            keep = np.zeros(n, np.uint8)
+            keep[lab[seeds > 0]] = 255
+            keep[0] = 0
+            fg = keep[lab]
         if diff is not None and self.edge_fraction > 0:
             # Peel the outer ring where the contrast has not reached half its nearby maximum:
             # the blur halo of a bold edge (a global low threshold cannot tell it from a
             # faint part). Only boundary pixels are tested, so faint parts stay attached.
             ring = cv2.subtract(fg, cv2.erode(fg, _KERNEL3_CROSS))
-            local = cv2.dilate(diff, self._edge_kernel)
-            weak = diff.astype(np.float32) < self.edge_fraction * local.astype(np.float32)
-            fg = np.where((ring > 0) & weak, 0, fg).astype(np.uint8)
+            # diff < edge_fraction * local, through the smallest contrast that is not weak.
+            floor = cv2.LUT(cv2.dilate(diff, self._edge_kernel), self._weak_below)
+            weak = cv2.compare(diff, floor, cv2.CMP_LT)
+            fg = cv2.subtract(fg, cv2.bitwise_and(ring, weak))
         if self._close is not None:
             fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, self._close)
         if self.fill_holes:
             fg = _fill_holes(fg)
         return fg
 
-    def blobs_from_foreground(
-        self, high: np.ndarray, low: np.ndarray | None = None, diff: np.ndarray | None = None
-    ) -> list[Blob]:
-        """Blobs above the noise area from seed and grow masks (see the class docstring)."""
-        low = high if low is None else low
-        out = []
-        min_area = self.min_area
-        for x0, y0, x1, y1 in self._candidates(high):
-            d = None if diff is None else diff[y0:y1, x0:x1]
-            crop = self._grow(high[y0:y1, x0:x1], low[y0:y1, x0:x1], d)
-            n, lab, stats, _ = cv2.connectedComponentsWithStats(crop, connectivity=8)
-            for k in range(1, n):
-                if stats[k, cv2.CC_STAT_AREA] < min_area:
-                    continue
-                bx, by, bw, bh = stats[k, :4]
-                mask = lab[by : by + bh, bx : bx + bw] == k
-                out.append(Blob(x0 + int(bx), y0 + int(by), mask))
-        return out
 
-    def blobs(self, gray: np.ndarray) -> list[Blob]:
-        """Foreground blobs of one grayscale frame."""
-        return self.blobs_from_foreground(*self.foreground(gray))
+class FrameForeground:
+    """The contrast and thresholds of one frame, computed on demand inside boxes.
+
+    ``high``: the full-frame seed mask where the model makes one anyway (``mog2``).
+    """
+
+    def __init__(self, model: BackgroundModel, gray: np.ndarray, gain: float, high):
+        self.model = model
+        self.gray = gray
+        self.gain = gain
+        self.high = high
+        # As before the crops: with an ROI, the grow mask is a separate (equal) image.
+        self.low = high if high is None or model.roi is None else high.copy()
+
+    def crop(self, x0: int, y0: int, x1: int, y1: int):
+        """Seed (high) and grow (low) masks (0/255 uint8) and the contrast inside a box."""
+        m = self.model
+        if self.high is not None:
+            return self.high[y0:y1, x0:x1], self.low[y0:y1, x0:x1], None
+        diff = m._contrast(self.gray[y0:y1, x0:x1], m.background[y0:y1, x0:x1], self.gain)
+        high = cv2.threshold(diff, m.threshold, 255, cv2.THRESH_BINARY)[1]
+        low_t = m.threshold if m.low_threshold is None else m.low_threshold
+        low = high
+        if low_t < m.threshold:
+            low = cv2.threshold(diff, low_t, 255, cv2.THRESH_BINARY)[1]
+        if m.roi is not None:
+            roi = m.roi[y0:y1, x0:x1]
+            high = cv2.bitwise_and(high, roi)
+            low = cv2.bitwise_and(low, roi)
+        return high, low, diff
+
+    def seeds(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """Boolean seed pixels (contrast above the threshold, inside the ROI) of a box."""
+        if self.high is not None:
+            return self.high[y0:y1, x0:x1] > 0
+        m = self.model
+        diff = m._contrast(self.gray[y0:y1, x0:x1], m.background[y0:y1, x0:x1], self.gain)
+        out = diff > m.threshold
+        if m.roi is not None:
+            out &= m.roi[y0:y1, x0:x1] > 0
+        return out
 
 
 def _fill_holes(fg: np.ndarray) -> np.ndarray:
-    """Fill background regions of a binary image that do not touch its border."""
-    h, w = fg.shape
-    padded = np.zeros((h + 2, w + 2), np.uint8)
-    padded[1:-1, 1:-1] = fg
-    mask = np.zeros((h + 4, w + 4), np.uint8)
-    cv2.floodFill(padded, mask, (0, 0), 255)
-    holes = padded[1:-1, 1:-1] == 0
-    if holes.any():
-        fg = fg.copy()
-        fg[holes] = 255
-    return fg
+    """Fill background regions of a binary (0/255) image that do not touch its border."""
+    padded = cv2.copyMakeBorder(fg, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    cv2.floodFill(padded, None, (0, 0), 255)
+    # Left at 0 by the fill: the holes; the result is the foreground or a hole.
+    return cv2.bitwise_or(fg, cv2.bitwise_not(padded[1:-1, 1:-1]))
 
 
 def _roi_image(height: int, width: int, roi: list[int] | None, roi_mask: Path | None):
@@ -366,7 +465,7 @@ def fit_background(
     """
     samples = sample_frames(path, n_samples, gray=True)
     k, height, width = samples.shape
-    bg = np.median(samples, axis=0).astype(np.uint8)
+    bg = _median(samples)
     if polarity == "auto":
         polarity = _auto_polarity(samples, bg)
     roi_img = _roi_image(height, width, roi, roi_mask)
@@ -439,6 +538,41 @@ def _noise(samples: np.ndarray, model: BackgroundModel) -> float:
     return float(1.4826 * np.median(np.abs(res - med)))
 
 
+def _order_stats(stack: np.ndarray, ks: list, chunk: int = 1 << 14) -> list[np.ndarray]:
+    """The ``k``-th smallest values (0-based) along axis 0 of a uint8 stack, for each ``k``.
+
+    ``k`` is a number or an array of the stack's other shape (one rank per pixel). Found bit
+    by bit from the top (the largest value with at most ``k`` smaller samples), in blocks of
+    pixels that stay in the cache: several times faster than a median along axis 0.
+    """
+    n = stack.shape[0]
+    flat = stack.reshape(n, -1)
+    size = flat.shape[1]
+    count_type = np.uint8 if n < 256 else np.uint16
+    ranks = [np.broadcast_to(np.asarray(k).reshape(-1), (size,)) for k in ks]
+    outs = [np.empty(size, np.uint8) for _ in ks]
+    count = np.empty(min(chunk, size), count_type)
+    for c0 in range(0, size, chunk):
+        block = flat[:, c0 : c0 + chunk]
+        m = block.shape[1]
+        for rank, out in zip(ranks, outs, strict=True):
+            r = rank[c0 : c0 + m]
+            v = np.zeros(m, np.uint8)
+            for bit in (128, 64, 32, 16, 8, 4, 2, 1):
+                candidate = v | np.uint8(bit)
+                np.sum(block < candidate, axis=0, dtype=count_type, out=count[:m])
+                v = np.where(count[:m] <= r, candidate, v)
+            out[c0 : c0 + m] = v
+    return [o.reshape(stack.shape[1:]) for o in outs]
+
+
+def _median(samples: np.ndarray) -> np.ndarray:
+    """Per-pixel median of a uint8 stack, truncated to uint8 (``np.median(..., axis=0)``)."""
+    n = samples.shape[0]
+    lo, hi = _order_stats(samples, [(n - 1) // 2, n // 2])
+    return ((lo.astype(np.uint16) + hi) >> 1).astype(np.uint8)
+
+
 def _deghost(samples: np.ndarray, bg: np.ndarray, model: BackgroundModel, t: float) -> np.ndarray:
     """Median of the samples leaving out each sample's (dilated) foreground pixels."""
     kernel = _disk(3)
@@ -451,16 +585,19 @@ def _deghost(samples: np.ndarray, bg: np.ndarray, model: BackgroundModel, t: flo
     if not touched.any():
         return bg
     ys, xs = np.nonzero(touched)
-    vals = samples[:, ys, xs].astype(np.float32)
-    vals[fg[:, ys, xs]] = np.nan
-    counts = np.isfinite(vals).sum(axis=0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: handled below
-        med = np.nanmedian(vals, axis=0)
+    left_out = fg[:, ys, xs]
+    counts = samples.shape[0] - left_out.sum(axis=0)
     # Pixels covered in (nearly) every sample keep the plain median.
     ok = counts >= max(3, samples.shape[0] // 5)
+    ys, xs, counts, left_out = ys[ok], xs[ok], counts[ok], left_out[:, ok]
+    vals = samples[:, ys, xs]
+    vals[left_out] = 255  # sorts after (or ties with) every kept value
+    lo, hi = _order_stats(vals, [(counts - 1) // 2, counts // 2])
+    total = lo.astype(np.uint16) + hi
+    half = total >> 1
     out = bg.copy()
-    out[ys[ok], xs[ok]] = np.clip(np.round(med[ok]), 0, 255).astype(np.uint8)
+    # The mean of the two middle values, rounded half to even (as numpy rounds).
+    out[ys, xs] = half + (total & half & 1)
     return out
 
 

@@ -5,8 +5,10 @@ from __future__ import annotations
 import logging
 import math
 import os
+import struct
 import tempfile
 import time
+import zlib
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -64,29 +66,128 @@ def run(ctx: StageContext) -> None:
     ctx.info.update(info)
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_ADLER_MOD = 65521
+
+
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    return (
+        struct.pack(">I", len(data))
+        + kind
+        + data
+        + struct.pack(">I", zlib.crc32(data, zlib.crc32(kind)))
+    )
+
+
+class SparseLabelPng:
+    """Lossless 8-bit grayscale PNG encoder for label maps that are zero outside a few bands.
+
+    A label map of placed masks is zero in every row that no mask reaches, and deflating a
+    megapixel of mostly zeros costs as much as decoding the video frame. Only the row bands
+    that masks cover are painted and compressed; runs of zero rows are pre-compressed
+    segments (one per power of two of rows, made once), joined by full flushes, which is a
+    valid zlib stream; the Adler-32 of a zero run follows from the running sums. Decodes like
+    any PNG (:func:`pipeline.masks.decode_label_map`).
+    """
+
+    def __init__(self, height: int, width: int, level: int = 1):
+        self.height, self.width, self.level = height, width, level
+        self._ihdr = _png_chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
+        self._iend = _png_chunk(b"IEND", b"")
+        self._zero_rows: dict[int, bytes] = {}
+
+    def _deflate(self, raw) -> bytes:
+        c = zlib.compressobj(self.level, zlib.DEFLATED, -15)
+        return c.compress(raw) + c.flush(zlib.Z_FULL_FLUSH)
+
+    def _zeros(self, rows: int, pieces: list[bytes]) -> None:
+        bit = 1
+        while rows:
+            if rows & bit:
+                seg = self._zero_rows.get(bit)
+                if seg is None:
+                    seg = self._zero_rows[bit] = self._deflate(bytes(bit * (self.width + 1)))
+                pieces.append(seg)
+                rows ^= bit
+            bit <<= 1
+
+    def encode(self, placed: list[tuple[int, int, int, np.ndarray]]) -> bytes:
+        """PNG of the label map in which each ``(value, x0, y0, mask)`` sets its mask's pixels.
+
+        Masks are painted in the given order (a later one wins where they overlap); values
+        must be below 256.
+        """
+        w = self.width
+        spans: list[list[int]] = []
+        for y0, y1 in sorted((int(p[2]), int(p[2]) + p[3].shape[0]) for p in placed):
+            if spans and y0 <= spans[-1][1]:
+                spans[-1][1] = max(spans[-1][1], y1)
+            else:
+                spans.append([y0, y1])
+        pieces: list[bytes] = []
+        a, b, y = 1, 0, 0
+        for s0, s1 in spans:
+            self._zeros(s0 - y, pieces)
+            b = (b + (s0 - y) * (w + 1) * a) % _ADLER_MOD
+            band = np.zeros((s1 - s0, w + 1), np.uint8)  # column 0: the row's filter byte
+            for value, x0, y0, mask in placed:
+                if s0 <= y0 < s1:
+                    h, mw = mask.shape
+                    band[y0 - s0 : y0 - s0 + h, 1 + x0 : 1 + x0 + mw][mask] = value
+            raw = band.data
+            pieces.append(self._deflate(raw))
+            adler = zlib.adler32(raw, (b << 16) | a)
+            a, b, y = adler & 0xFFFF, adler >> 16, s1
+        self._zeros(self.height - y, pieces)
+        b = (b + (self.height - y) * (w + 1) * a) % _ADLER_MOD
+        pieces.append(b"\x03\x00")  # an empty final block
+        idat = b"\x78\x01" + b"".join(pieces) + struct.pack(">I", (b << 16) | a)
+        return _PNG_SIGNATURE + self._ihdr + _png_chunk(b"IDAT", idat) + self._iend
+
+
 class _ProvisionalMasks:
     """Label maps with provisional slot numbers, spooled to a hidden Parquet file.
 
-    PNG encoding runs in a worker thread (OpenCV releases the GIL), at most ``pending``
-    frames behind, so memory stays bounded.
+    Each frame arrives as its placed masks; painting and PNG encoding run in a worker thread
+    (zlib and OpenCV release the GIL), at most ``pending`` frames behind, so memory stays
+    bounded.
     """
 
-    def __init__(self, work_dir: Path, video_id: str, pending: int = 8):
+    def __init__(
+        self,
+        work_dir: Path,
+        video_id: str,
+        height: int,
+        width: int,
+        n_agents: int,
+        pending: int = 8,
+    ):
         fd, name = tempfile.mkstemp(
             prefix=f".{video_id}.masks.", suffix=".provisional", dir=work_dir
         )
         os.close(fd)
         self.path = Path(name)
         self.video_id = video_id
+        self.height, self.width = height, width
+        self._png = SparseLabelPng(height, width) if n_agents < 256 else None
         self._writer = pq.ParquetWriter(self.path, MASKS_SCHEMA)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="png")
         self._pending: deque = deque()
         self._max_pending = pending
         self._rows: list[tuple[int, int, int, bytes]] = []
 
-    def add(self, frame: int, labels: np.ndarray) -> None:
-        h, w = labels.shape
-        self._pending.append((frame, h, w, self._pool.submit(encode_label_map, labels)))
+    def _encode(self, placed: list[tuple[int, int, int, np.ndarray]]) -> bytes:
+        if self._png is not None:
+            return self._png.encode(placed)
+        labels = np.zeros((self.height, self.width), np.uint16)
+        for slot, x0, y0, mask in placed:
+            labels[y0 : y0 + mask.shape[0], x0 : x0 + mask.shape[1]][mask] = slot
+        return encode_label_map(labels)
+
+    def add(self, frame: int, placed: list[tuple[int, int, int, np.ndarray]]) -> None:
+        """Queue frame ``frame``: its ``(slot, x0, y0, mask)`` placements, in slot order."""
+        job = self._pool.submit(self._encode, placed)
+        self._pending.append((frame, self.height, self.width, job))
         while len(self._pending) > self._max_pending:
             self._collect()
 
@@ -201,7 +302,7 @@ def segment_video(
     video_info = probe(path, fps)
     n_hint = video_info.n_frames if stop is None else stop
     t_fit = time.perf_counter()
-    spool = _ProvisionalMasks(work_dir, video_id)
+    spool = _ProvisionalMasks(work_dir, video_id, model.height, model.width, n_agents)
     shapes: list[list] = []  # per frame: per provisional slot (Shape, score, flags)
     cx, cy, feats, groups = [], [], [], []
     try:
@@ -211,9 +312,9 @@ def segment_video(
             if i != expected:
                 raise SegmentError(f"{path}: frame {i} arrived after frame {expected - 1}")
             expected += 1
-            high, low, diff = model.foreground(gray)
-            obs = tracker.update(i, model.blobs_from_foreground(high, low, diff), gray)
-            labels = np.zeros(gray.shape, np.uint8 if n_agents < 256 else np.uint16)
+            blobs, fore = model.detect(gray)
+            obs = tracker.update(i, blobs, gray)
+            placed = []  # (slot, x0, y0, mask), painted in slot order by the spool
             row, fx, fy, ff, fg = [], [], [], [], []
             for slot, o in enumerate(obs, start=1):
                 seg = o.segment
@@ -225,11 +326,11 @@ def segment_video(
                     fg.append(-1)
                     continue
                 y1, x1 = seg.y0 + seg.mask.shape[0], seg.x0 + seg.mask.shape[1]
-                labels[seg.y0 : y1, seg.x0 : x1][seg.mask] = slot
+                placed.append((slot, seg.x0, seg.y0, seg.mask))
                 shape = measure(seg.mask, seg.x0, seg.y0)
                 axis = None
                 if config.heading_axis == "core":
-                    seeds = high[seg.y0 : y1, seg.x0 : x1] > 0
+                    seeds = fore.seeds(seg.x0, seg.y0, x1, y1)
                     axis = core_shape(seg.mask, seeds, seg.x0, seg.y0)
                 row.append((shape, math.exp(-o.cost), o.flags, axis))
                 fx.append(shape.cx)
@@ -237,7 +338,7 @@ def segment_video(
                 bright = float(gray[seg.y0 : y1, seg.x0 : x1][seg.mask].mean())
                 ff.append((shape.area, bright, shape.major))
                 fg.append(o.group)
-            spool.add(i, labels)
+            spool.add(i, placed)
             shapes.append(row)
             cx.append(fx)
             cy.append(fy)

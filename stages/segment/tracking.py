@@ -35,7 +35,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from stages.segment import FRAGMENTED, MERGED, UNCERTAIN
-from stages.segment.background import Blob
+from stages.segment.background import Blob, area_centroid, as_u8
 
 log = logging.getLogger(__name__)
 
@@ -56,10 +56,8 @@ class Segment:
     owner: int | None = None
 
     def __post_init__(self) -> None:
-        ys, xs = np.nonzero(self.mask)
-        self.area = int(len(xs))
-        self.cx = float(xs.mean()) + self.x0 if self.area else math.nan
-        self.cy = float(ys.mean()) + self.y0 if self.area else math.nan
+        self.area, cx, cy = area_centroid(self.mask)
+        self.cx, self.cy = cx + self.x0, cy + self.y0
 
 
 @dataclass
@@ -71,6 +69,7 @@ class AgentState:
     x0: int = 0
     y0: int = 0
     mask: np.ndarray | None = None
+    mask_px: int = 0  # pixels of ``mask``
     cx: float = math.nan
     cy: float = math.nan
     vx: float = 0.0
@@ -201,10 +200,13 @@ def split_seeded(
 
 
 def _pixel_cov(mask: np.ndarray) -> np.ndarray:
-    ys, xs = np.nonzero(mask)
-    if len(xs) < 3:
+    """Sample covariance (x, y) of the mask's pixel coordinates, plus a quarter pixel."""
+    m = cv2.moments(as_u8(mask), binaryImage=True)
+    n = m["m00"]
+    if n < 3:
         return np.eye(2)
-    return np.cov(np.stack([xs, ys]).astype(float)) + 0.25 * np.eye(2)
+    cov = np.array([[m["mu20"], m["mu11"]], [m["mu11"], m["mu02"]]]) / (n - 1)
+    return cov + 0.25 * np.eye(2)
 
 
 def split_gmm(
@@ -398,7 +400,7 @@ class Tracker:
         if gated and dist > self._gate(state, frame):
             return _INFEASIBLE
         inter = overlap(mx, my, state.mask, seg.x0, seg.y0, seg.mask)
-        iou = inter / max(1, state.mask.sum() + seg.area - inter)
+        iou = inter / max(1, state.mask_px + seg.area - inter)
         darea = abs(math.log(max(seg.area, 1) / max(state.area, 1)))
         wd, wi, wa = self.w
         return wd * dist / self.length + wi * (1 - iou) + wa * darea
@@ -602,7 +604,7 @@ class Tracker:
             if not seg.merged and len(blob_users_all.get(seg.blob, [])) <= 1:
                 st.template_cov = st.cov
             st.seen = True
-            st.x0, st.y0, st.mask = seg.x0, seg.y0, seg.mask
+            st.x0, st.y0, st.mask, st.mask_px = seg.x0, seg.y0, seg.mask, seg.area
             st.cx, st.cy = seg.cx, seg.cy
             st.last_seen = frame
         for o in obs:

@@ -339,3 +339,57 @@ def test_declaration_inputs(tmp_path):
     assert STAGE.name == "segment" and STAGE.upstream == () and STAGE.per_video
     assert [a.name for a in STAGE.artifacts] == ["masks", "tracks"]
     assert SegmentConfig().method == "background"
+
+
+def test_sparse_label_png_decodes_to_the_painted_label_map():
+    from pipeline.masks import decode_label_map
+    from stages.segment.run import SparseLabelPng
+
+    rng = np.random.default_rng(3)
+    for h, w in [(1, 1), (37, 53), (130, 64)]:
+        enc = SparseLabelPng(h, w)
+        assert (decode_label_map(enc.encode([])) == 0).all()
+        for _ in range(20):
+            ref = np.zeros((h, w), np.uint8)
+            placed = []
+            for value in range(1, int(rng.integers(1, 5)) + 1):
+                mh, mw = int(rng.integers(1, h + 1)), int(rng.integers(1, w + 1))
+                y0, x0 = int(rng.integers(0, h - mh + 1)), int(rng.integers(0, w - mw + 1))
+                mask = rng.random((mh, mw)) < 0.6
+                placed.append((value, x0, y0, mask))
+                ref[y0 : y0 + mh, x0 : x0 + mw][mask] = value  # later masks win overlaps
+            out = decode_label_map(enc.encode(placed))
+            assert out.shape == (h, w) and np.array_equal(out, ref)
+
+
+def test_background_order_statistics_match_numpy():
+    from stages.segment.background import _deghost, _median, _order_stats
+
+    rng = np.random.default_rng(4)
+    stack = rng.integers(0, 256, (9, 13, 17), dtype=np.uint8)
+    stack[:, 0, :] = 255
+    assert np.array_equal(_median(stack), np.median(stack, axis=0).astype(np.uint8))
+    assert np.array_equal(_median(stack[:8]), np.median(stack[:8], axis=0).astype(np.uint8))
+    ranks = rng.integers(0, 9, (13, 17))
+    (got,) = _order_stats(stack, [ranks])
+    assert np.array_equal(got, np.take_along_axis(np.sort(stack, axis=0), ranks[None], 0)[0])
+
+    # Deghosting: the median of each pixel's samples outside the (dilated) foreground.
+    samples = rng.integers(90, 111, (10, 24, 24), dtype=np.uint8)
+    samples[2:7, 5:15, 5:15] = 200
+    bg = _median(samples)
+
+    class Model:
+        def difference(self, s):
+            return cv2.subtract(s, bg)
+
+    out = _deghost(samples, bg, Model(), 40.0)
+    # The reference: NaN out each sample's foreground (contrast above half the threshold,
+    # dilated by a 7 px disc), NaN median, pixels left in at least 3 samples.
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
+    fg = np.stack([cv2.dilate((cv2.subtract(s, bg) > 20).astype(np.uint8), disc) for s in samples])
+    vals = np.where(fg > 0, np.nan, samples.astype(float))
+    use = (fg > 0).any(axis=0) & ((fg == 0).sum(axis=0) >= 3)
+    expect = bg.copy()
+    expect[use] = np.round(np.nanmedian(vals[:, use], axis=0)).astype(np.uint8)
+    assert use.any() and np.array_equal(out, expect)
