@@ -24,7 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from paper_protocol import parse_sets, print_tables, protocol  # noqa: E402
+from paper_protocol import parse_sets, parse_variants, print_tables, protocol  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,8 +47,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     from pipeline.formats.calms21 import import_calms21
 
+    # Settings are checked before the import, which takes minutes on the full release.
+    variants, overrides = parse_variants(args.variants), parse_sets(args.set)
     project = import_calms21(args.root, args.out, args.videos, args.skip_missing_videos)
-    rows = protocol(project, "calms21", args.variants.split(","), parse_sets(args.set))
+    rows = protocol(project, "calms21", variants, overrides)
     print_tables(rows, "calms21")
     return 0
 

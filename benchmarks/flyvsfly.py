@@ -22,7 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from paper_protocol import parse_sets, print_tables, protocol  # noqa: E402
+from paper_protocol import parse_sets, parse_variants, print_tables, protocol  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,8 +43,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     from pipeline.formats.flyvsfly import import_flyvsfly
 
+    # Settings are checked before the import, which takes minutes on the full release.
+    variants, overrides = parse_variants(args.variants), parse_sets(args.set)
     project = import_flyvsfly(args.root, args.out, args.split, args.skip_missing_videos)
-    rows = protocol(project, "flyvsfly", args.variants.split(","), parse_sets(args.set))
+    rows = protocol(project, "flyvsfly", variants, overrides)
     print_tables(rows, "flyvsfly")
     return 0
 

@@ -21,7 +21,9 @@ are written next to the project (``bench-<variant>-<features>.yaml``) and kept, 
 be inspected or resumed with ``bkind run`` / ``bkind status``. ``--set`` overrides stage settings
 for every run, e.g. ``--set discover.epochs=2 --set discover.backbone=resnet50``.
 
-Prints one table of measured values next to the paper's (DESIGN.md, "Headline results").
+Prints the measured values next to the paper's (DESIGN.md, "Headline results"): a %-MSE table
+(with the regression from the mask centroids alone as a baseline row, which the paper does not
+report) and, with labels, a MAP table.
 """
 
 from __future__ import annotations
@@ -60,15 +62,47 @@ FEATURE_LABELS = {"pose": "pose", "conf": "+confidence", "cov": "+covariance", "
 
 
 def parse_sets(items: list[str]) -> dict[str, dict]:
-    """``["discover.epochs=2", ...]`` -> ``{"discover": {"epochs": 2}}`` (values parsed as YAML)."""
+    """``["discover.epochs=2", ...]`` -> ``{"discover": {"epochs": 2}}`` (values parsed as YAML).
+
+    Stage and setting names are checked here, so a typo exits before a long import; values
+    are checked with the project when each run starts.
+    """
+    import dataclasses
+    import difflib
+
+    from stages import STAGES
+
+    configs = {s.name: {f.name for f in dataclasses.fields(s.config)} for s in STAGES}
     out: dict[str, dict] = {}
     for item in items:
         key, sep, value = item.partition("=")
         stage, dot, name = key.partition(".")
         if not sep or not dot or not name:
             raise SystemExit(f"--set {item!r}: expected STAGE.KEY=VALUE")
+        if stage not in configs:
+            bad, kind, known = stage, "stage", set(configs)
+        else:
+            bad, kind, known = name, f"setting of {stage}", configs[stage]
+        if bad not in known:
+            hint = difflib.get_close_matches(bad, sorted(known), n=1)
+            raise SystemExit(
+                f"--set {item!r}: unknown {kind} {bad!r}"
+                + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                + f"; choose from {', '.join(sorted(known))}"
+            )
         out.setdefault(stage, {})[name] = yaml.safe_load(value)
     return out
+
+
+def parse_variants(text: str) -> list[str]:
+    """``"bkind,bkind-multi"`` -> the list of variants; an unknown name exits with a message."""
+    variants = [v for v in text.split(",") if v]
+    unknown = sorted(set(variants) - set(MASKING))
+    if unknown or not variants:
+        raise SystemExit(
+            f"--variants {text!r}: unknown {unknown or 'none given'}; choose from {sorted(MASKING)}"
+        )
+    return variants
 
 
 def variant_file(project: Path, variant: str, features: str, overrides: dict[str, dict]) -> Path:
@@ -142,8 +176,11 @@ def fmt(x: float | None, digits: int = 3) -> str:
     return "-" if x is None or x != x else f"{x:.{digits}f}"
 
 
-def print_tables(rows: list[dict], dataset: str | None, out=sys.stdout) -> None:
-    """Markdown tables of the measured values and the paper's."""
+def print_tables(rows: list[dict], dataset: str | None, out=None) -> None:
+    """Markdown tables of the measured values and the paper's (to ``out``, default stdout)."""
+    # sys.stdout is looked up per call, not bound as the default at import time, so a
+    # redirected stdout (contextlib.redirect_stdout, pytest's capture) receives the tables.
+    out = out if out is not None else sys.stdout
     paper = PAPER.get(dataset or "", {})
     print("| method | %-MSE (measured) | %-MSE (paper) |", file=out)
     print("|---|---|---|", file=out)
@@ -154,6 +191,14 @@ def print_tables(rows: list[dict], dataset: str | None, out=sys.stdout) -> None:
                 f"{fmt(paper.get('pct_mse', {}).get(r['variant']))} |",
                 file=out,
             )
+    # The regression from the segment stage's mask centroids alone: what the discovered
+    # keypoints must beat to carry pose (the paper reports no such number).
+    centroid = next((r for r in rows if "pct_mse/mask_centroid" in r), None)
+    if centroid is not None:
+        print(
+            f"| mask centroid (baseline) | {fmt(centroid['pct_mse/mask_centroid'])} | - |",
+            file=out,
+        )
     cls = [r for r in rows if "MAP_mean" in r]
     if cls:
         print(
@@ -185,12 +230,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    variants = [v for v in args.variants.split(",") if v]
-    unknown = set(variants) - set(MASKING)
-    if unknown:
-        raise SystemExit(f"--variants: unknown {sorted(unknown)}; choose from {sorted(MASKING)}")
     rows = protocol(
-        args.project.resolve(), args.dataset, variants, parse_sets(args.set), not args.no_classify
+        args.project.resolve(),
+        args.dataset,
+        parse_variants(args.variants),
+        parse_sets(args.set),
+        not args.no_classify,
     )
     print_tables(rows, args.dataset)
     return 0

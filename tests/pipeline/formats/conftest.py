@@ -214,3 +214,166 @@ def cell(items, shape=None) -> np.ndarray:
     for i, v in enumerate(items):
         out[i] = v
     return out.reshape(shape or (1, len(items)))
+
+
+class AgentClip:
+    """Two (or more) bright ellipses circling on a dark floor, with body points that follow them.
+
+    Agent ``i`` orbits the frame centre on its own radius, speed and direction, its long axis
+    along the direction of motion (the heading), so a background-subtraction segmenter finds
+    one blob per agent and keypoints regressed from the masks are meaningful. Agents keep
+    apart: the orbits differ by more than the sum of the half-widths.
+
+    Parameters
+    ----------
+    n_frames
+        Length of the clip.
+    size
+        ``(width, height)`` in pixels.
+    agents
+        Number of agents (one orbit each).
+    seed
+        Seed of the small jitter on positions and headings.
+    """
+
+    def __init__(
+        self, n_frames: int, size: tuple[int, int] = (128, 96), agents: int = 2, seed: int = 0
+    ) -> None:
+        rng = np.random.default_rng(seed)
+        w, h = size
+        t = np.arange(n_frames)[:, None]
+        radius = min(w, h) * np.linspace(0.36, 0.16, agents)[None]
+        # rad per frame: periods of 40 and 30 frames, neighbours circling opposite ways
+        i = np.arange(agents)
+        speed = (2 * np.pi / (40 - 10 * (i % 2)) * (-1.0) ** i)[None]
+        phase = rng.uniform(0, 2 * np.pi, agents)[None]
+        theta = phase + speed * t
+        self.size = size
+        self.centers = np.stack(
+            [w / 2 + radius * np.cos(theta), h / 2 + radius * np.sin(theta)], -1
+        ) + rng.normal(0, 0.3, (n_frames, agents, 2))
+        # the tangent of the orbit: the direction of motion
+        self.angles = theta + np.sign(speed) * np.pi / 2 + rng.normal(0, 0.05, theta.shape)
+        self.axes = np.tile([min(w, h) * 0.1, min(w, h) * 0.045], (agents, 1))  # semi-axes
+        self.brightness = np.linspace(255, 190, agents).round().astype(int)
+
+    def points(self, offsets: np.ndarray) -> np.ndarray:
+        """``(frames, agents, P, 2)`` image points at body-frame ``offsets`` ``(P, 2)``.
+
+        Offsets are in units of the semi-axes: ``(1, 0)`` is the front tip of the long axis,
+        ``(0, 1)`` the right side (image y points down).
+        """
+        o = np.asarray(offsets, np.float64)[None, None] * self.axes[None, :, None]
+        c, s = np.cos(self.angles)[..., None], np.sin(self.angles)[..., None]
+        x = self.centers[..., None, 0] + c * o[..., 0] - s * o[..., 1]
+        y = self.centers[..., None, 1] + s * o[..., 0] + c * o[..., 1]
+        return np.stack([x, y], -1)
+
+    def write(self, path: Path, fps: float = 30.0) -> Path:
+        """Render the clip as an MP4-coded video (any container OpenCV writes: .mp4, .avi)."""
+        import cv2
+
+        w, h = self.size
+        path.parent.mkdir(parents=True, exist_ok=True)
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        assert writer.isOpened()
+        for f in range(len(self.centers)):
+            img = np.full((h, w, 3), 25, np.uint8)
+            for a in range(self.centers.shape[1]):
+                cv2.ellipse(
+                    img,
+                    (self.centers[f, a] * 16).round().astype(int).tolist(),
+                    (self.axes[a] * 16).round().astype(int).tolist(),
+                    float(np.degrees(self.angles[f, a])),
+                    0,
+                    360,
+                    (int(self.brightness[a]),) * 3,
+                    -1,
+                    cv2.LINE_AA,
+                    shift=4,
+                )
+            writer.write(img)
+        writer.release()
+        return path
+
+
+# ------------------------------------------------------------------ CalMS21 task 1
+
+CALMS21_VOCAB = {"attack": 0, "investigation": 1, "mount": 2, "other": 3}
+
+
+def calms21_sequence(keypoints: np.ndarray, scores: np.ndarray, annotations) -> dict:
+    """One sequence entry of a task-1 JSON from ``(T, mouse, keypoint, xy)`` points."""
+    return {
+        "keypoints": np.asarray(keypoints).transpose(0, 1, 3, 2).round(2).tolist(),
+        "scores": np.asarray(scores).round(3).tolist(),
+        "annotations": [int(a) for a in annotations],
+        "metadata": {"annotator-id": 0, "vocab": dict(CALMS21_VOCAB)},
+    }
+
+
+def write_calms21_release(root: Path, splits: dict[str, dict[str, dict]], video) -> Path:
+    """The CalMS21 task-1 release under ``root``: the JSON files and ``task1_videos_mp4/``.
+
+    ``splits`` maps ``train``/``test`` to ``{sequence name: sequence}``; ``video(path, split,
+    name)`` writes the video of each sequence at the release's path for it.
+    """
+    root.mkdir(parents=True, exist_ok=True)
+    for split, seqs in splits.items():
+        (root / f"calms21_task1_{split}.json").write_text(json.dumps({"annotator-id_0": seqs}))
+        for name in seqs:
+            video(root / "task1_videos_mp4" / split / f"{name.split('/')[-1]}.mp4", split, name)
+    return root
+
+
+# ------------------------------------------------------------------ FlyTracker
+
+FLYTRACKER_NAMES = [
+    "pos x",
+    "pos y",
+    "ori",
+    "major axis len",
+    "minor axis len",
+    "body area",
+    "fg area",
+    "img contrast",
+    "min fg dist",
+    "wing l x",
+    "wing l y",
+    "wing r x",
+    "wing r y",
+    "wing l ang",
+    "wing l len",
+    "wing r ang",
+    "wing r len",
+    *[f"leg {i} {c}" for i in range(1, 7) for c in "xy"],
+    *[f"leg {i} ang" for i in range(1, 7)],
+]
+"""FlyTracker's ``trk.names``."""
+
+
+def write_flytracker_movie(
+    folder: Path,
+    movie: str,
+    data: np.ndarray,
+    behs: list[str] | None,
+    bouts: np.ndarray | None,
+    v73: bool = False,
+) -> tuple[Path, Path | None]:
+    """``<movie>_track.mat`` (``trk.names``, ``trk.data``) and ``<movie>_actions.mat``.
+
+    ``data`` is ``[n_flies, n_frames, n_fields]`` over :data:`FLYTRACKER_NAMES`; ``bouts`` the
+    ``{n_flies, n_behs}`` cell array of ``[start, end, flag]`` rows (1-based, inclusive). With
+    ``behs=None`` no actions file is written. ``v73`` writes MATLAB -v7.3 (HDF5) files, else v5.
+    """
+    import scipy.io
+
+    save = write_mat73 if v73 else scipy.io.savemat
+    folder.mkdir(parents=True, exist_ok=True)
+    track = folder / f"{movie}_track.mat"
+    save(track, {"trk": {"names": cell(FLYTRACKER_NAMES), "data": data}})
+    if behs is None:
+        return track, None
+    actions = folder / f"{movie}_actions.mat"
+    save(actions, {"behs": cell(behs), "bouts": bouts})
+    return track, actions

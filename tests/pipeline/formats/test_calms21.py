@@ -12,20 +12,23 @@ import yaml
 from pipeline.cli import main
 from pipeline.formats import FormatError
 from pipeline.formats.calms21 import KEYPOINT_NAMES, PAPER_STAGES, import_calms21, read_calms21
-from tests.pipeline.formats.conftest import write_video
+from tests.pipeline.formats.conftest import (
+    CALMS21_VOCAB,
+    calms21_sequence,
+    write_calms21_release,
+    write_video,
+)
 
-VOCAB = {"attack": 0, "investigation": 1, "mount": 2, "other": 3}
+VOCAB = CALMS21_VOCAB
 
 
 def _sequence(n, seed, labels=None):
     rng = np.random.default_rng(seed)
-    kp = rng.uniform(0, 570, (n, 2, 2, 7)).round(2)  # [T][mouse][xy][keypoint]
-    return {
-        "keypoints": kp.tolist(),
-        "scores": rng.uniform(0, 1, (n, 2, 7)).round(3).tolist(),
-        "annotations": labels if labels is not None else rng.integers(0, 4, n).tolist(),
-        "metadata": {"annotator-id": 0, "vocab": dict(VOCAB)},
-    }
+    return calms21_sequence(
+        rng.uniform(0, 570, (n, 2, 7, 2)),  # (T, mouse, keypoint, xy)
+        rng.uniform(0, 1, (n, 2, 7)),
+        labels if labels is not None else rng.integers(0, 4, n),
+    )
 
 
 @pytest.fixture
@@ -37,12 +40,9 @@ def calms(tmp_path):
         "task1/train/mouse002 task1 (b)": _sequence(4, 1),
     }
     test = {"task1/test/mouse003_task1_annotator1": _sequence(3, 2)}
-    root.mkdir()
-    (root / "calms21_task1_train.json").write_text(json.dumps({"annotator-id_0": train}))
-    (root / "calms21_task1_test.json").write_text(json.dumps({"annotator-id_0": test}))
-    for split, seqs in (("train", train), ("test", test)):
-        for name in seqs:
-            write_video(root / "task1_videos_mp4" / split / f"{name.split('/')[-1]}.mp4", 3)
+    write_calms21_release(
+        root, {"train": train, "test": test}, lambda path, split, name: write_video(path, 3)
+    )
     return root, train, test
 
 

@@ -11,29 +11,15 @@ import yaml
 from pipeline.cli import main
 from pipeline.formats import FormatError
 from pipeline.formats.flyvsfly import PAPER_STAGES, import_flyvsfly, read_actions, read_track
-from tests.pipeline.formats.conftest import cell, write_mat73, write_video
+from tests.pipeline.formats.conftest import (
+    FLYTRACKER_NAMES,
+    cell,
+    write_flytracker_movie,
+    write_mat73,
+    write_video,
+)
 
-NAMES = [
-    "pos x",
-    "pos y",
-    "ori",
-    "major axis len",
-    "minor axis len",
-    "body area",
-    "fg area",
-    "img contrast",
-    "min fg dist",
-    "wing l x",
-    "wing l y",
-    "wing r x",
-    "wing r y",
-    "wing l ang",
-    "wing l len",
-    "wing r ang",
-    "wing r len",
-    *[f"leg {i} {c}" for i in range(1, 7) for c in "xy"],
-    *[f"leg {i} ang" for i in range(1, 7)],
-]  # FlyTracker's trk.names
+NAMES = FLYTRACKER_NAMES
 KP = ["body", "wing l", "wing r"] + [f"leg {i}" for i in range(1, 7)]
 BEHS = ["lunge", "wing threat", "tussle"]
 
@@ -59,22 +45,15 @@ def _bouts(n_frames):
 
 
 def _write_movie(folder, movie, n_frames, seed, v73=False, actions=True):
-    folder.mkdir(parents=True, exist_ok=True)
     data = _data(n_frames, seed)
-    if v73:
-        write_mat73(folder / f"{movie}_track.mat", {"trk": {"names": cell(NAMES), "data": data}})
-        if actions:
-            write_mat73(
-                folder / f"{movie}_actions.mat", {"behs": cell(BEHS), "bouts": _bouts(n_frames)}
-            )
-    else:
-        scipy.io.savemat(
-            folder / f"{movie}_track.mat", {"trk": {"names": cell(NAMES), "data": data}}
-        )
-        if actions:
-            scipy.io.savemat(
-                folder / f"{movie}_actions.mat", {"behs": cell(BEHS), "bouts": _bouts(n_frames)}
-            )
+    write_flytracker_movie(
+        folder,
+        movie,
+        data,
+        BEHS if actions else None,
+        _bouts(n_frames) if actions else None,
+        v73=v73,
+    )
     write_video(folder / f"{movie}.avi", 3)
     return data
 
