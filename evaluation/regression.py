@@ -36,6 +36,12 @@ exists and whose inputs are all finite; :math:`\hat{\cdot}` the prediction):
 
 and the same two sums restricted to one body part (over all agents) for the per-part table.
 
+Identities: mask slots are numbered per video (slot 1 of one video need not be the animal
+that is slot 1 of another), while a regression fitted on one video's columns is applied to
+another's. So the ground-truth agents of each video are first matched to its mask slots
+(:func:`match_gt_agents`: the slot whose mask centroid is nearest to the agent's keypoints, in
+most frames), and the targets are ordered by slot: "the animal in slot 1", "in slot 2", ...
+
 Missing values:
 
 * a missing GT point (no row, NaN x or y, or ``visible`` False) is left out of its own
@@ -133,6 +139,86 @@ def keypoint_matrix(
     order = [(coord, a, k) for a, k in columns for coord in ("x", "y")]
     wide = wide.reindex(index=np.asarray(frames), columns=pd.MultiIndex.from_tuples(order))
     return wide.to_numpy(dtype=np.float64, copy=True), columns
+
+
+@dataclass
+class AgentMatch:
+    """Ground-truth agents of one video matched to its mask slots.
+
+    Attributes
+    ----------
+    slot_of
+        GT agent name (as a string) -> mask slot.
+    agreement
+        Share of the frames (with a GT agent and mask slots present) in which each GT agent's
+        nearest mask centroid is its matched slot.
+    frames
+        Frames that voted.
+    """
+
+    slot_of: dict[str, int]
+    agreement: float
+    frames: int
+
+
+def match_gt_agents(
+    gt: pd.DataFrame, tracks: pd.DataFrame, agents: Sequence[int], *, source: str = "keypoints"
+) -> AgentMatch:
+    """Match each ground-truth agent to the mask slot that follows it (one global assignment).
+
+    In every frame each GT agent votes for the slot whose mask centroid is nearest to the mean
+    of its visible points; the assignment maximising the votes (Hungarian) wins.
+
+    Parameters
+    ----------
+    gt
+        keypoints_gt rows of one video (``frame``, ``agent``, ``x``, ``y``, optional ``visible``).
+    tracks
+        Segment tracks of the same video (``frame``, ``agent``, ``cx``, ``cy``).
+    agents
+        The mask slots.
+    source
+        Name used in error messages.
+
+    Raises
+    ------
+    ValueError
+        When there are more GT agents than slots.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    pts = gt[np.isfinite(gt["x"]) & np.isfinite(gt["y"])]
+    if "visible" in pts:
+        pts = pts[pts["visible"].astype(bool)]
+    names = sorted({str(a) for a in gt["agent"]})
+    if len(names) > len(agents):
+        raise ValueError(
+            f"{source}: {len(names)} ground-truth agents ({', '.join(names)}) but only "
+            f"{len(agents)} mask slots"
+        )
+    centre = (
+        pts.assign(agent=pts["agent"].astype(str))
+        .groupby(["frame", "agent"])[["x", "y"]]
+        .mean()
+        .unstack("agent")
+    )
+    slots = _track_table(tracks, centre.index.to_numpy(), agents, ("cx", "cy"), "tracks")
+    slots = slots.reshape(len(centre), len(agents), 2)
+    votes = np.zeros((len(names), len(agents)))
+    voted = 0
+    for gi, name in enumerate(names):
+        if ("x", name) not in centre:
+            continue
+        g = centre[[("x", name), ("y", name)]].to_numpy()
+        d = np.linalg.norm(slots - g[:, None, :], axis=-1)
+        ok = np.isfinite(g).all(1) & np.isfinite(d).any(1)
+        best = np.nanargmin(np.where(np.isfinite(d[ok]), d[ok], np.inf), axis=1)
+        np.add.at(votes[gi], best, 1)
+        voted += int(ok.sum())
+    rows, cols = linear_sum_assignment(-votes)
+    slot_of = {names[r]: int(agents[c]) for r, c in zip(rows, cols, strict=True)}
+    agreement = float(votes[rows, cols].sum() / voted) if voted else math.nan
+    return AgentMatch(slot_of, agreement, int(len(centre)))
 
 
 def _track_table(tracks: pd.DataFrame, frames: np.ndarray, agents: Sequence[int], cols, source):

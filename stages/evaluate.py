@@ -60,10 +60,16 @@ class EvaluateConfig:
     keypoints
         Score the discovered keypoints (regression, stills, loss curve). ``False`` drops the
         ``discover`` and ``heatmaps`` upstreams, e.g. for a run on ground-truth keypoints.
+    match_agents
+        Before the regression, match each video's ground-truth agents to its mask slots
+        (:func:`evaluation.regression.match_gt_agents`), so the targets of every video are in
+        slot order; mask slots are numbered per video. ``False``: the ground truth's own
+        agent order.
     """
 
     regression: bool = True
     keypoints: bool = True
+    match_agents: bool = True
     stills: int = 4
     title: str | None = None
 
@@ -197,6 +203,7 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
         keypoint_regression,
         mask_centroid_inputs,
         mask_ellipse_inputs,
+        match_gt_agents,
     )
 
     gt_videos = [v for v in ctx.videos if v.keypoints_gt is not None]
@@ -209,6 +216,28 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
         )
         return []
     gts = {v.id: _read_gt(v) for v in gt_videos}
+    agents = list(range(1, ctx.project.agents + 1))
+    tracks = {v.id: ctx.read_frame("segment", "tracks", v.id) for v in gt_videos}
+    names = sorted({str(a) for t in gts.values() for a in t["agent"]})
+    if ctx.config.match_agents and len(names) <= len(agents):
+        # Rename each video's GT agents after their matched slot, so the targets of every
+        # video are in the same (slot) order.
+        for v in gt_videos:
+            m = match_gt_agents(gts[v.id], tracks[v.id], agents, source=str(v.keypoints_gt))
+            rename = {g: f"slot {slot}" for g, slot in m.slot_of.items()}
+            gts[v.id] = gts[v.id].assign(agent=gts[v.id]["agent"].astype(str).map(rename))
+            order = ", ".join(f"{g} -> slot {s}" for g, s in sorted(m.slot_of.items()))
+            notes.append(
+                f"{v.id}: ground-truth agents matched to mask slots ({order}; agreement "
+                f"{m.agreement:.1%} of {m.frames} frames)"
+            )
+            if m.agreement < 0.9:
+                logger.warning(
+                    "%s: ground-truth agents follow the mask slots in only %.1f%% of frames "
+                    "(identity swaps in the masks?)",
+                    v.id,
+                    100 * m.agreement,
+                )
     use_kp = ctx.config.keypoints
     heat = {v.id: ctx.read_frame("heatmaps", "", v.id) for v in gt_videos} if use_kp else {}
 
@@ -218,7 +247,6 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
 
     gt_cols = pairs(gts.values())
     kp_cols = pairs(heat.values()) if use_kp else []
-    agents = list(range(1, ctx.project.agents + 1))
     parts = [str(k) for _, k in gt_cols]
     sets: dict[str, dict[str, list]] = {}
     ys: dict[str, list] = {"train": [], "test": []}
@@ -231,10 +259,9 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
         ys[v.split].append(y)
         if v.split == "test":
             sizes.append(np.tile(size, (len(frames), 1)))
-        tracks = ctx.read_frame("segment", "tracks", v.id)
         tsrc = str(ctx.upstream_path("segment", "tracks", v.id))
-        cen, _ = mask_centroid_inputs(tracks, frames, size, agents, source=tsrc)
-        ell, _ = mask_ellipse_inputs(tracks, frames, size, agents, source=tsrc)
+        cen, _ = mask_centroid_inputs(tracks[v.id], frames, size, agents, source=tsrc)
+        ell, _ = mask_ellipse_inputs(tracks[v.id], frames, size, agents, source=tsrc)
         inputs = [("mask_centroid", cen), ("mask_ellipse", ell)]
         if use_kp:
             kp, _ = keypoint_matrix(

@@ -229,6 +229,63 @@ def test_evaluate_scores_classifier_and_regression(tmp_path):
     assert manifest["info"]["MAP_mean"] == pytest.approx(value("MAP_mean"))
 
 
+@pytest.mark.parametrize("match", [True, False])
+def test_gt_agents_are_matched_to_each_videos_mask_slots(tmp_path, match):
+    """The test video's GT numbers the animals the other way round from its mask slots."""
+    torch.set_num_threads(1)
+    path = project(tmp_path)
+    gt = tmp_path / "gt" / "v2.parquet"
+    df = pd.read_parquet(gt)
+    df["agent"] = df["agent"].map({1: 2, 2: 1})
+    df.to_parquet(gt)
+    data = yaml.safe_load(path.read_text())
+    data["stages"]["evaluate"]["match_agents"] = match
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    run_stages(path, STAGES)
+    m = read_table(
+        tmp_path / "work" / "evaluate" / "metrics.parquet", EVALUATE.artifact("metrics").spec
+    ).to_pandas()
+    kp = m[(m.metric == "pct_mse/keypoints") & m.behaviour.isna()].value.item()
+    cen = m[(m.metric == "pct_mse/mask_centroid") & m.behaviour.isna()].value.item()
+    if match:
+        assert kp < 0.01  # as with consistent numbering
+        report = (tmp_path / "work" / "evaluate" / "report.html").read_text()
+        assert (
+            "v2: ground-truth agents matched to mask slots (1 -&gt; slot 2, 2 -&gt; slot 1"
+            in report
+        )
+    else:
+        assert kp > 1.0 and cen > 1.0  # the regression predicts the other animal
+
+
+def test_match_gt_agents_votes_by_nearest_centroid():
+    from evaluation.regression import match_gt_agents
+
+    frames = np.arange(20)
+    gt = pd.DataFrame(
+        {
+            "frame": np.repeat(frames, 2),
+            "agent": np.tile(["a", "b"], 20),
+            "x": np.tile([90.0, 10.0], 20),
+            "y": np.tile([5.0, 5.0], 20),
+        }
+    )
+    tracks = pd.DataFrame(
+        {
+            "frame": np.repeat(frames, 3),
+            "agent": np.tile([1, 2, 3], 20),
+            "cx": np.tile([12.0, 50.0, 88.0], 20),
+            "cy": np.tile([5.0, 5.0, 5.0], 20),
+        }
+    )
+    tracks.loc[(tracks.frame < 4) & (tracks.agent == 3), "cx"] = np.nan  # slot 3 missing
+    m = match_gt_agents(gt, tracks, [1, 2, 3])
+    assert m.slot_of == {"a": 3, "b": 1}
+    assert m.agreement == pytest.approx((16 + 20) / 40)  # a votes slot 2 while 3 is missing
+    with pytest.raises(ValueError, match="3 ground-truth agents.*2 mask slots"):
+        match_gt_agents(gt.assign(agent=np.tile(["a", "b", "c", "a"], 10)), tracks, [1, 2])
+
+
 def test_evaluate_without_ground_truth_says_what_it_skipped(tmp_path):
     path = project(tmp_path, gt=False, labelled={0, 1})
     run_stages(path, STAGES)
