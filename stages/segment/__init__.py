@@ -128,6 +128,12 @@ class SegmentConfig:
         mixture model, for drifting light; animals that stop for long fade into it).
     background_frames
         Frames sampled for the median, the threshold and the typical animal area.
+    background_scope
+        Where those frames are sampled for a video that is a frame range of its file
+        (``frames:`` in the project): ``file``, across the whole file (the same camera and
+        arena; a short range in which the animals hardly move would otherwise leave them in
+        its median), or ``video``, within the range only (e.g. when the rest of the file is
+        lit or framed differently).
     polarity
         ``light-on-dark`` (animals brighter than the background), ``dark-on-light``, or
         ``auto`` (decided from the sampled frames).
@@ -193,6 +199,7 @@ class SegmentConfig:
     agents_mode: Literal["fixed", "variable"] = "fixed"
     background: Literal["median", "mog2"] = "median"
     background_frames: int = 24
+    background_scope: Literal["file", "video"] = "file"
     polarity: Literal["auto", "light-on-dark", "dark-on-light"] = "auto"
     threshold: float | None = None
     low_threshold: float | None = None

@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 from pipeline.masks import MASKS_SCHEMA, decode_label_map, encode_label_map, relabel
 from pipeline.progress import progress
 from pipeline.stage import StageContext
-from pipeline.video import iter_frames, prefetch, probe
+from pipeline.video import Clip, iter_frames, prefetch, probe
 from stages.segment import RELINKED, SegmentConfig
 from stages.segment.background import SegmentError, fit_background
 from stages.segment.heading import heading_lag
@@ -270,8 +270,11 @@ def segment_video(
     A dict of run facts for the manifest, plus ``"tracks"``: the tracks table.
     """
     t_start = time.perf_counter()
+    background_from = path
+    if isinstance(path, Clip) and config.background_scope == "file":
+        background_from = path.path
     model = fit_background(
-        path,
+        background_from,
         n_agents,
         method=config.background,
         n_samples=config.background_frames,

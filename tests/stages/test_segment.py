@@ -150,6 +150,24 @@ def test_frame_range_of_a_video_is_segmented_as_its_own_video(pass_by, tmp_path)
     assert min(m.iou.values()) >= 0.9, m.iou
 
 
+@pytest.mark.parametrize("scope", ["file", "video"])
+def test_background_of_a_still_frame_range_comes_from_the_whole_file(tmp_path, scope):
+    frames, labels = ellipse_world(n_frames=40)
+    still = np.concatenate([np.repeat(frames[:1], 12, axis=0), frames])  # 12 frames, no motion
+    video = write_frames(tmp_path / "frames", still)
+    segment = {"background_scope": scope}
+    project = write_project(tmp_path, {"v": video}, segment=segment, v={"frames": [0, 12]})
+    if scope == "video":  # the animals are part of the range's own median
+        with pytest.raises(SegmentError, match="no foreground in 12 frames"):
+            run_segment(project)
+        return
+    _, out = run_segment(project)
+    gt = tmp_path / "gt.masks.parquet"
+    pq.write_table(masks_table("v", list(range(12)), [labels[0]] * 12), gt)
+    m = mask_metrics(out / "v.masks.parquet", gt, 2)
+    assert min(m.iou.values()) >= 0.9, m.iou
+
+
 def test_tracks_measure_the_masks(pass_by):
     _, _, _, _, out = pass_by
     df = pq.read_table(out / "v.tracks.parquet").to_pandas()
