@@ -76,7 +76,7 @@ VAL_FIT = 0.75  # selection score: regression fitted on this share of the train 
 # The recipe under test (issue-10 prototype, see benchmarks/results/real_flies.md): agent-centred
 # crops at 64 px rotated to the motion-resolved heading, both frames of a pair cut with the
 # window of frame t, logit gating, K=8, gap 3, target at half resolution, reconstruction loss
-# only, small rotations and brightness jitter.
+# only, small rotations and brightness jitter, the other fly painted out of each crop.
 RECIPE = {
     "keypoints": 8,
     "masking": "per_agent",
@@ -86,6 +86,7 @@ RECIPE = {
     "image_size": 64,
     "align": "heading",
     "crop_window": "same",
+    "isolate": True,
     "frame_gap": 3,
     "target_scale": 0.5,
     "recon_loss": "mse",

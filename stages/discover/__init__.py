@@ -134,8 +134,9 @@ class DiscoverConfig:
         Crop mode: paint the other agents' pixels in each crop with the crop's background
         (median of its pixels outside every mask), in training and inference alike, so a
         neighbouring animal neither feeds the encoder nor moves the reconstruction target.
-        In the issue-10 prototype this took the learned keypoints from 23% to 48% below the
-        mask-centroid %-MSE on the courting pair (centered_pair).
+        The default since it was measured (``benchmarks/real_flies.py``, 600 steps, chosen on
+        the train-frames-only val score): val %-MSE 0.0272 -> 0.0240 (centered_pair) and
+        0.0079 -> 0.0077 (fly_pair_3000); test 0.0561 -> 0.0506 and 0.0080 -> 0.0078.
     frame_gap
         T of the frame pairs (t, t+T); a list trains on several gaps.
     frame_stride
@@ -230,7 +231,7 @@ class DiscoverConfig:
     crop_scale: float = 0.85
     align: Literal["none", "major_axis", "heading"] = "heading"
     crop_window: Literal["same", "own"] = "same"
-    isolate: bool = False
+    isolate: bool = True
     frame_gap: int | tuple[int, ...] = 6
     frame_stride: int = 1
 

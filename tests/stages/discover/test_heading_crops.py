@@ -107,7 +107,9 @@ def test_training_pairs_cut_t_plus_gap_with_the_window_of_t(heading_video, windo
             mask_pose(labels[window_frame] == agent),
             heading=float(table.loc[(window_frame, agent), "heading"]),
         )
-        img, own, _ = agent_crop(frames[u], labels[u], agent, pose, 40.0, 32, "heading")
+        img, own, _ = agent_crop(
+            frames[u], labels[u], agent, pose, 40.0, 32, "heading", isolate=cfg.isolate
+        )
         np.testing.assert_array_equal(data.labels[b], own)
         np.testing.assert_array_equal(data.images[b], img)
     if window == "same":
