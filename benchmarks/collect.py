@@ -13,6 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ORDER = [
     "demo",
     "real_flies",
+    "fly_projects",
     "synth",
     "segment",
     "discover",
