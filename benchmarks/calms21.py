@@ -2,6 +2,7 @@
 
     python benchmarks/calms21.py --root DIR [--videos DIR] [--out DIR] [--skip-missing-videos]
                                  [--set STAGE.KEY=VALUE ...] [--variants bkind,bkind-multi]
+                                 [--no-classify]
 
 ``DIR`` holds ``calms21_task1_train.json`` and ``calms21_task1_test.json`` (the
 ``task1_classic_classification`` release) and ``task1_videos_mp4/{train,test}/`` (the video
@@ -41,6 +42,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-missing-videos", action="store_true")
     parser.add_argument("--variants", default="bkind,bkind-multi")
     parser.add_argument("--set", action="append", default=[], metavar="STAGE.KEY=VALUE")
+    parser.add_argument(
+        "--no-classify",
+        action="store_true",
+        help="skip the +confidence, +covariance and GT-keypoint classification runs",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -50,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     # Settings are checked before the import, which takes minutes on the full release.
     variants, overrides = parse_variants(args.variants), parse_sets(args.set)
     project = import_calms21(args.root, args.out, args.videos, args.skip_missing_videos)
-    rows = protocol(project, "calms21", variants, overrides)
+    rows = protocol(project, "calms21", variants, overrides, not args.no_classify)
     print_tables(rows, "calms21")
     return 0
 

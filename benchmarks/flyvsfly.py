@@ -1,7 +1,7 @@
 """Fly vs. Fly end to end: import the FlyTracker-format data, run the paper's protocol, print tables.
 
     python benchmarks/flyvsfly.py --root DIR [--out DIR] [--split train|test]
-                                  [--skip-missing-videos] [--set STAGE.KEY=VALUE ...]
+                                  [--skip-missing-videos] [--set STAGE.KEY=VALUE ...] [--no-classify]
 
 ``DIR`` is searched for ``*_track.mat`` / ``*_actions.mat`` pairs with their videos (see
 :mod:`pipeline.formats.flyvsfly` for the layout and the split rule; ``.seq`` videos must be
@@ -37,6 +37,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-missing-videos", action="store_true")
     parser.add_argument("--variants", default="bkind,bkind-multi")
     parser.add_argument("--set", action="append", default=[], metavar="STAGE.KEY=VALUE")
+    parser.add_argument(
+        "--no-classify",
+        action="store_true",
+        help="skip the +confidence, +covariance and GT-keypoint classification runs",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -46,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     # Settings are checked before the import, which takes minutes on the full release.
     variants, overrides = parse_variants(args.variants), parse_sets(args.set)
     project = import_flyvsfly(args.root, args.out, args.split, args.skip_missing_videos)
-    rows = protocol(project, "flyvsfly", variants, overrides)
+    rows = protocol(project, "flyvsfly", variants, overrides, not args.no_classify)
     print_tables(rows, "flyvsfly")
     return 0
 

@@ -243,6 +243,13 @@ def test_flyvsfly_runner(tmp_path, capsys):
     mse, maps = check_tables(capsys.readouterr().out, "FlyTracker")
     ids = ["test_movieC_movieC", "train_movieA_movieA", "train_movieB_movieB"]
     check_workdirs(out, ids, behs, mse, maps)
+    # --no-classify on the same project reuses what was trained and runs no classification
+    # feature sets beyond the pose run (whose evaluate still scores the labelled videos)
+    args = ["--root", str(root), "--out", str(out), *TINY_ARGS, "--no-classify"]
+    assert load_runner("flyvsfly").main(args) == 0
+    text = capsys.readouterr().out
+    assert "| bkind-multi | 0." in text and "| bkind-multi | pose |" in text
+    assert "+confidence" not in text and "GT keypoints" not in text
 
 
 @pytest.mark.parametrize("name", ["calms21", "flyvsfly"])
