@@ -5,6 +5,8 @@ A label map is an (H, W) integer image: 0 is background and n is agent slot n.
 
 from __future__ import annotations
 
+import struct
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -34,6 +36,85 @@ def encode_label_map(labels: np.ndarray) -> bytes:
     if not ok:
         raise ValueError("could not encode label map as PNG")
     return buf.tobytes()
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_ADLER_MOD = 65521
+
+
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    return (
+        struct.pack(">I", len(data))
+        + kind
+        + data
+        + struct.pack(">I", zlib.crc32(data, zlib.crc32(kind)))
+    )
+
+
+class SparseLabelPng:
+    """Lossless 8-bit grayscale PNG encoder for label maps that are zero outside a few bands.
+
+    A label map of placed masks is zero in every row that no mask reaches, and deflating a
+    megapixel of mostly zeros costs as much as decoding the video frame. Only the row bands
+    that masks cover are painted and compressed; runs of zero rows are pre-compressed
+    segments (one per power of two of rows, made once), joined by full flushes, which is a
+    valid zlib stream; the Adler-32 of a zero run follows from the running sums. Decodes like
+    any PNG (:func:`decode_label_map`); :func:`encode_label_map` is the general encoder.
+    """
+
+    def __init__(self, height: int, width: int, level: int = 1):
+        self.height, self.width, self.level = height, width, level
+        self._ihdr = _png_chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
+        self._iend = _png_chunk(b"IEND", b"")
+        self._zero_rows: dict[int, bytes] = {}
+
+    def _deflate(self, raw) -> bytes:
+        c = zlib.compressobj(self.level, zlib.DEFLATED, -15)
+        return c.compress(raw) + c.flush(zlib.Z_FULL_FLUSH)
+
+    def _zeros(self, rows: int, pieces: list[bytes]) -> None:
+        bit = 1
+        while rows:
+            if rows & bit:
+                seg = self._zero_rows.get(bit)
+                if seg is None:
+                    seg = self._zero_rows[bit] = self._deflate(bytes(bit * (self.width + 1)))
+                pieces.append(seg)
+                rows ^= bit
+            bit <<= 1
+
+    def encode(self, placed: list[tuple[int, int, int, np.ndarray]]) -> bytes:
+        """PNG of the label map in which each ``(value, x0, y0, mask)`` sets its mask's pixels.
+
+        Masks are painted in the given order (a later one wins where they overlap); values
+        must be below 256.
+        """
+        w = self.width
+        spans: list[list[int]] = []
+        for y0, y1 in sorted((int(p[2]), int(p[2]) + p[3].shape[0]) for p in placed):
+            if spans and y0 <= spans[-1][1]:
+                spans[-1][1] = max(spans[-1][1], y1)
+            else:
+                spans.append([y0, y1])
+        pieces: list[bytes] = []
+        a, b, y = 1, 0, 0
+        for s0, s1 in spans:
+            self._zeros(s0 - y, pieces)
+            b = (b + (s0 - y) * (w + 1) * a) % _ADLER_MOD
+            band = np.zeros((s1 - s0, w + 1), np.uint8)  # column 0: the row's filter byte
+            for value, x0, y0, mask in placed:
+                if s0 <= y0 < s1:
+                    h, mw = mask.shape
+                    band[y0 - s0 : y0 - s0 + h, 1 + x0 : 1 + x0 + mw][mask] = value
+            raw = band.data
+            pieces.append(self._deflate(raw))
+            adler = zlib.adler32(raw, (b << 16) | a)
+            a, b, y = adler & 0xFFFF, adler >> 16, s1
+        self._zeros(self.height - y, pieces)
+        b = (b + (self.height - y) * (w + 1) * a) % _ADLER_MOD
+        pieces.append(b"\x03\x00")  # an empty final block
+        idat = b"\x78\x01" + b"".join(pieces) + struct.pack(">I", (b << 16) | a)
+        return _PNG_SIGNATURE + self._ihdr + _png_chunk(b"IDAT", idat) + self._iend
 
 
 def decode_label_map(data: bytes) -> np.ndarray:

@@ -8,6 +8,7 @@ import pytest
 
 from pipeline.masks import (
     MASKS_SCHEMA,
+    SparseLabelPng,
     decode_label_map,
     encode_label_map,
     iter_masks,
@@ -53,3 +54,21 @@ def test_read_masks_rejects_mixed_sizes():
 def test_relabel():
     lab = np.array([[0, 1, 2], [2, 1, 3]])
     assert (relabel(lab, {1: 2, 2: 1}) == [[0, 2, 1], [1, 2, 0]]).all()
+
+
+def test_sparse_label_png_decodes_to_the_painted_label_map():
+    rng = np.random.default_rng(3)
+    for h, w in [(1, 1), (37, 53), (130, 64)]:
+        enc = SparseLabelPng(h, w)
+        assert (decode_label_map(enc.encode([])) == 0).all()
+        for _ in range(20):
+            ref = np.zeros((h, w), np.uint8)
+            placed = []
+            for value in range(1, int(rng.integers(1, 5)) + 1):
+                mh, mw = int(rng.integers(1, h + 1)), int(rng.integers(1, w + 1))
+                y0, x0 = int(rng.integers(0, h - mh + 1)), int(rng.integers(0, w - mw + 1))
+                mask = rng.random((mh, mw)) < 0.6
+                placed.append((value, x0, y0, mask))
+                ref[y0 : y0 + mh, x0 : x0 + mw][mask] = value  # later masks win overlaps
+            out = decode_label_map(enc.encode(placed))
+            assert out.shape == (h, w) and np.array_equal(out, ref)

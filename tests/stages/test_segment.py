@@ -359,27 +359,6 @@ def test_declaration_inputs(tmp_path):
     assert SegmentConfig().method == "background"
 
 
-def test_sparse_label_png_decodes_to_the_painted_label_map():
-    from pipeline.masks import decode_label_map
-    from stages.segment.run import SparseLabelPng
-
-    rng = np.random.default_rng(3)
-    for h, w in [(1, 1), (37, 53), (130, 64)]:
-        enc = SparseLabelPng(h, w)
-        assert (decode_label_map(enc.encode([])) == 0).all()
-        for _ in range(20):
-            ref = np.zeros((h, w), np.uint8)
-            placed = []
-            for value in range(1, int(rng.integers(1, 5)) + 1):
-                mh, mw = int(rng.integers(1, h + 1)), int(rng.integers(1, w + 1))
-                y0, x0 = int(rng.integers(0, h - mh + 1)), int(rng.integers(0, w - mw + 1))
-                mask = rng.random((mh, mw)) < 0.6
-                placed.append((value, x0, y0, mask))
-                ref[y0 : y0 + mh, x0 : x0 + mw][mask] = value  # later masks win overlaps
-            out = decode_label_map(enc.encode(placed))
-            assert out.shape == (h, w) and np.array_equal(out, ref)
-
-
 def test_background_order_statistics_match_numpy():
     from stages.segment.background import _deghost, _median, _order_stats
 
