@@ -12,7 +12,7 @@ from pipeline.masks import MASKS_SCHEMA, encode_label_map
 from pipeline.store import ArtifactError, TableSpec, check_schema, write_table
 from stages.heatmaps import FLAG_ABSENT, FLAG_MASK_TOO_SMALL, HEATMAPS_SCHEMA
 from stages.heatmaps.run import paired_batches, rows_table
-from tests.stages.discover.conftest import FRAME_MODE
+from tests.stages.discover.conftest import FRAME_MODE, TINY_STAGE
 
 
 def _frames_dir(root, n, h=24, w=40):
@@ -256,15 +256,7 @@ def pipeline_run(tmp_path_factory):
     data = yaml.safe_load(path.read_text())
     data["device"] = "cpu"
     data["stages"] = {
-        "discover": {
-            "image_size": 32,
-            "keypoints": K,
-            "epochs": 1,
-            "steps_per_epoch": 2,
-            "batch_size": 2,
-            "overlay_samples": 1,
-            **FRAME_MODE,
-        },
+        "discover": {**TINY_STAGE, "keypoints": K, **FRAME_MODE},
         "heatmaps": {"batch_size": BATCH},
         "features": {"max_gap": 2},
     }
@@ -344,16 +336,7 @@ def test_a_frame_range_runs_through_segment_discover_and_heatmaps(tmp_path):
     data = yaml.safe_load(path.read_text())
     data["device"] = "cpu"
     data["videos"] = [dict(data["videos"][0], frames=[5, None])]
-    data["stages"] = {
-        "discover": {
-            "image_size": 32,
-            "keypoints": 3,
-            "epochs": 1,
-            "steps_per_epoch": 2,
-            "batch_size": 2,
-            "overlay_samples": 1,
-        },
-    }
+    data["stages"] = {"discover": dict(TINY_STAGE)}
     path.write_text(yaml.safe_dump(data))
     stages = [SEGMENT, DISCOVER, HEATMAPS]
     project = load_project(path, stages=stages)

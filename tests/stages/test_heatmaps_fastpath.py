@@ -12,6 +12,7 @@ import torch
 from pipeline.store import ArtifactError
 from stages.heatmaps import HeatmapsConfig
 from stages.heatmaps.run import autocast_dtype, paired_batches, prefetched
+from tests.stages.discover.conftest import TINY_STAGE
 from tests.stages.test_heatmaps import _frames_dir, _masks
 
 
@@ -88,16 +89,7 @@ def trained(tmp_path_factory):
     path = make_dataset(root, SynthConfig(frames=22, videos=2, width=80, height=64, seed=7))
     data = yaml.safe_load(path.read_text())
     data["device"] = "cpu"
-    data["stages"] = {
-        "discover": {
-            "image_size": 32,
-            "keypoints": 3,
-            "epochs": 1,
-            "steps_per_epoch": 2,
-            "batch_size": 2,
-            "overlay_samples": 1,
-        }
-    }
+    data["stages"] = {"discover": dict(TINY_STAGE)}
     path.write_text(yaml.safe_dump(data))
     project = load_project(path)
     Runner(project).run(until="discover")

@@ -106,6 +106,12 @@ FRAME_MODE = dict(
 )
 
 
+#: The ``stages.discover`` section of a tiny project that runs the real stage in seconds.
+TINY_STAGE = dict(
+    image_size=32, keypoints=3, epochs=1, steps_per_epoch=2, batch_size=2, overlay_samples=1
+)
+
+
 def tiny_config(**kw) -> DiscoverConfig:
     """A config small enough for CPU tests."""
     base = dict(
