@@ -3,9 +3,10 @@
 The head/tail axis that the ``heading`` column is resolved from is measured on the agent's
 *body core* when there is one (:func:`core_shape`): the mask's pixels of strong contrast. A mask
 grown to include spread wings and legs can be nearly round, or longest across the wings, while
-the bright (or dark) body inside it stays an elongated ellipse along the animal. On the shared
-fly videos the core axis gave the right head/tail sign in 100% (centered_pair) and 99.8%
-(fly_pair_3000) of frames, against 97.6% and 95.5% from the whole mask.
+the bright (or dark) body inside it stays an elongated ellipse along the animal. On the test
+frames of the shared fly videos (``benchmarks/real_flies.py``) the head/tail sign was right in
+97.9% (centered_pair) and 99.7% (fly_pair_3000) of frames with the core axis, against 87.4%
+and 95.8% with the whole mask.
 """
 
 from __future__ import annotations
