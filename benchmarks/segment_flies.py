@@ -230,7 +230,8 @@ def main() -> None:
     ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "flies"))
     ap.add_argument("--memory-child")
     ap.add_argument("--stop", type=int)
-    ap.add_argument("--synth-frames", type=int, default=300)
+    ap.add_argument("--synth-frames", type=int, default=300, help="0: no synthetic section")
+    ap.add_argument("--repeats", type=int, default=3, help="paired decode / segment runs")
     args = ap.parse_args()
     if args.memory_child:
         memory_child(args.memory_child, args.stop)
@@ -245,10 +246,16 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         for name, (vname, tname) in VIDEOS.items():
             video = data / vname
-            n, dec = decode_seconds(video)
-            t = time.perf_counter()
-            info = segment(video, Path(d))
-            seg = time.perf_counter() - t
+            # Decode-only and segmentation alternate, so that both see the same machine
+            # load; the ratio is the median of the paired runs.
+            runs = []
+            for _ in range(args.repeats):
+                n, dec = decode_seconds(video)
+                t = time.perf_counter()
+                info = segment(video, Path(d))
+                runs.append((dec, time.perf_counter() - t))
+            dec, seg = np.median(runs, axis=0)
+            ratios = sorted(a / b for a, b in runs)
             pts = (
                 thorax_analysis_h5(data / tname)
                 if tname.endswith(".h5")
@@ -261,7 +268,8 @@ def main() -> None:
             overlay(video, Path(info["masks"]), ROOT / "docs" / f"segment_{name}.png")
             lines.append(
                 f"| {name} | {n} | {k.consistency:.4f} / {ident:.4f} (covered {k.covered:.4f}) | "
-                f"{n / dec:.0f} | {n / seg:.0f} | {dec / seg:.2f} | "
+                f"{n / dec:.0f} | {n / seg:.0f} | {np.median(ratios):.2f} "
+                f"({ratios[0]:.2f}-{ratios[-1]:.2f}) | "
                 f"{mem_all['peak_mib']:.0f} / {mem_300['peak_mib']:.0f} "
                 f"(+{100 * (mem_all['peak_mib'] / mem_300['peak_mib'] - 1):.0f}%) |"
             )
@@ -272,7 +280,7 @@ def main() -> None:
     synth = [
         "| synthetic video | mean mask IoU per agent | IDF1 | ID switches | merged frames |",
         "|---|---|---|---|---|",
-        *synth_rows(args.synth_frames),
+        *(synth_rows(args.synth_frames) if args.synth_frames else []),
     ]
     load = os.getloadavg()
     header = (
@@ -285,7 +293,8 @@ def main() -> None:
         "Identity consistency: share of (frame, SLEAP track) pairs whose thorax lies in the mask "
         "of the slot assigned to that track (one global assignment); *covered*: share whose "
         "thorax lies in any agent's mask. Ratio: decode-only time / segment time, same video, "
-        "same run (segment time includes sampling the background). Overlays: "
+        f"same run, median (min-max) of {args.repeats} alternating pairs; fps columns are "
+        "medians (segment time includes sampling the background). Overlays: "
         + ", ".join(f"`docs/segment_{n}.png`" for n in VIDEOS)
         + ".\n\n"
         + "\n".join(synth)

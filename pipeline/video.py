@@ -22,10 +22,13 @@ import queue
 import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from itertools import pairwise
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
+
+from pipeline.keyframes import key_frames
 
 log = logging.getLogger(__name__)
 
@@ -343,10 +346,14 @@ def sample_frames(path: VideoSource, n: int, gray: bool = True) -> np.ndarray:
     """About ``n`` frames spread evenly over the whole video (or clip), as (n', H, W[, 3]).
 
     For statistics (a background median, an intensity threshold), not for per-frame
-    results. On a video file it either seeks to each sample (not guaranteed frame-exact) or
-    decodes the whole file without colour conversion, keeping the samples, whichever the
-    first two seeks predict to be faster: seeking costs a decode from the previous key
-    frame, so it wins for long videos and loses for short ones with sparse key frames.
+    results: seeking is not guaranteed frame-exact, and the samples are only near the even
+    positions. When the container lists its key frames (MP4 / QuickTime,
+    :func:`pipeline.keyframes.key_frames`), each key-frame interval's samples are read just
+    after its key frame (:func:`key_frame_plan`), where a seek is cheap. Otherwise it either
+    seeks to each sample or decodes the whole file without colour conversion, keeping the
+    samples, whichever the first seeks predict to be faster: seeking costs a decode from the
+    previous key frame, so it wins for long videos and loses for short ones with sparse key
+    frames.
     """
     import time
 
@@ -367,6 +374,16 @@ def sample_frames(path: VideoSource, n: int, gray: bool = True) -> np.ndarray:
     if not cap.isOpened():
         raise VideoError(f"{path}: cannot open video (unreadable, corrupt or unsupported)")
     got: dict[int, np.ndarray] = {}
+    plan = key_frame_plan(idx, key_frames(path), offset, total)
+    if plan is not None:
+        try:
+            frames = _read_plan(cap, plan, code)
+        finally:
+            cap.release()
+        if frames is not None:
+            return frames
+        log.info("%s: sampling after key frames failed; sampling by position instead", path)
+        cap = cv2.VideoCapture(str(path))
     try:
         cap.grab()  # the first grab includes the decoder's start-up
         t0 = time.perf_counter()
@@ -390,6 +407,68 @@ def sample_frames(path: VideoSource, n: int, gray: bool = True) -> np.ndarray:
     if seek_ok:
         return np.stack([got[i] for i in idx])
     return np.stack(_sequential_sample(path, idx, code))
+
+
+# OpenCV's FFmpeg reader seeks to the key frame before ``target - 16`` and decodes forward,
+# so a target this far after a key frame costs that many decodes, not a whole group of
+# pictures (measured on the shared fly videos: 33 ms against 200-350 ms per seek).
+SEEK_BACKOFF = 16
+AFTER_KEY = SEEK_BACKOFF + 2  # two frames of slack for B-frame reordering
+
+
+def key_frame_plan(
+    ideal: list[int], keys: list[int] | None, lo: int, hi: int, spread: int = 32
+) -> list[list[int]] | None:
+    """Frames to sample near ``ideal``, grouped into runs that each start just after a key frame.
+
+    Each key-frame interval of ``[lo, hi)`` gets as many samples as ``ideal`` puts in it,
+    ``spread`` frames apart (less where the interval is short), starting ``AFTER_KEY``
+    frames after its key frame: one cheap seek, then decoding forward. ``None`` when there are
+    too few key frames for that to spread the samples over the video (under one interval per
+    four samples), when they are so dense that a seek anywhere is cheap (intervals under
+    ``2 * AFTER_KEY`` frames), or when it would not decode clearly fewer frames than one
+    sequential pass.
+    """
+    if not keys or not ideal:
+        return None
+    starts = [lo] + [k for k in keys if lo < k < hi]
+    if len(starts) * 4 < len(ideal) or np.median(np.diff(starts + [hi])) < 2 * AFTER_KEY:
+        return None
+    bounds = starts + [hi]
+    runs, cost = [], 0
+    for j, (a, b) in enumerate(pairwise(bounds)):
+        c = sum(a <= i < b for i in ideal)
+        if c == 0:
+            continue
+        first = a if (j == 0 and a not in keys) else a + AFTER_KEY
+        first = min(first, b - 1)
+        step = max(1, min(spread, (b - first) // c))
+        run = [p for p in range(first, first + c * step, step) if p < b]
+        runs.append(run)
+        back = max([k for k in keys if k <= max(0, first - SEEK_BACKOFF)], default=0)
+        cost += first - back + run[-1] - first + 1
+    return runs if cost < 0.5 * hi else None
+
+
+def _read_plan(cap, runs: list[list[int]], code: int) -> np.ndarray | None:
+    """Frames of :func:`key_frame_plan`'s runs (a seek per run, then grabs); ``None`` on failure."""
+    import cv2
+
+    frames = []
+    for run in runs:
+        if not cap.set(cv2.CAP_PROP_POS_FRAMES, run[0]):
+            return None
+        at = run[0]
+        for p in run:
+            for _ in range(p - at):
+                if not cap.grab():
+                    return None
+            ok, img = cap.read()
+            if not ok or img is None:
+                return None
+            frames.append(cv2.cvtColor(img, code))
+            at = p + 1
+    return np.stack(frames)
 
 
 def _seek_read(cap, indices: list[int], code: int, out: dict[int, np.ndarray]) -> bool:

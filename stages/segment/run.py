@@ -12,6 +12,7 @@ from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -233,6 +234,10 @@ def segment_video(
     spool = _ProvisionalMasks(work_dir, video_id, model.height, model.width, n_agents)
     shapes: list[list] = []  # per frame: per provisional slot (Shape, score, flags)
     cx, cy, feats, groups = [], [], [], []
+    # OpenCV's worker pool costs more than it saves on the small crops worked here, and the
+    # decoder's own threads keep the other cores busy (+6% frames/s on the fly video).
+    cv_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
     try:
         expected = 0
         frames = iter_frames(path, stop=stop, gray=True, on_mismatch=config.frame_count_check)
@@ -311,6 +316,7 @@ def segment_video(
                     flags |= RELINKED
                 rows.add(t, slot, shape, score, flags, axis)
     finally:
+        cv2.setNumThreads(cv_threads)
         spool.remove()
     tracks = rows.table()
     flags = tracks.column("flags").to_numpy()
