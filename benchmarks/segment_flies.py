@@ -77,7 +77,7 @@ def thorax_slp(path: Path) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["frame", "track", "x", "y"])
 
 
-def segment(video: Path, out_dir: Path, stop: int | None = None) -> dict:
+def segment(video: Path, out_dir: Path, stop: int | None = None, **settings) -> dict:
     """Run the background segmenter on ``video`` (2 agents) into ``out_dir``."""
     from pipeline.masks import MASKS_SCHEMA
     from pipeline.store import TableSpec, TableWriter
@@ -90,7 +90,7 @@ def segment(video: Path, out_dir: Path, stop: int | None = None) -> dict:
         video,
         video.stem,
         2,
-        SegmentConfig(),
+        SegmentConfig(**settings),
         lambda: TableWriter(masks, TableSpec(MASKS_SCHEMA)),
         out_dir,
         stop=stop,
@@ -175,36 +175,72 @@ def overlay(video: Path, masks: Path, out_png: Path, n: int = 4) -> None:
     cv2.imwrite(str(out_png), cv2.cvtColor(np.hstack(tiles), cv2.COLOR_RGB2BGR))
 
 
-def synth_rows(frames: int) -> list[str]:
+def frame_kinds(gt: np.ndarray) -> dict[str, np.ndarray]:
+    """Frames where the animals are apart, touch (neither hidden), or one is partly hidden.
+
+    Hidden: an animal's visible area is under 80% of its median visible area (mounts,
+    attacks); touch: the two ground-truth masks share an edge.
+    """
+    import cv2
+
+    area = np.array([[(g == k).sum() for k in (1, 2)] for g in gt], float)
+    hidden = (area < 0.8 * np.median(area, axis=0)).any(axis=1)
+    kernel = np.ones((3, 3), np.uint8)
+    touch = np.array([(cv2.dilate((g == 1).astype(np.uint8), kernel) & (g == 2)).any() for g in gt])
+    return {"apart": ~touch & ~hidden, "touch": touch & ~hidden, "hidden": hidden}
+
+
+SYNTH = [  # (body, appearance, segment settings)
+    ("mouse", "same", {}),
+    ("fly", "same", {}),
+    ("mouse", "different", {"polarity": "both"}),
+]
+
+
+def synth_rows(frames: int, seeds: tuple[int, ...] = (0, 1)) -> list[str]:
     import yaml
 
     from evaluation.identity import mask_metrics
     from evaluation.synth import SynthConfig, make_dataset
+    from pipeline.masks import read_masks
 
     rows = []
     with tempfile.TemporaryDirectory() as d:
-        for body in ("mouse", "fly"):
-            cfg = SynthConfig(
-                agents=2,
-                frames=frames,
-                videos=2,
-                width=256,
-                height=256,
-                seed=0,
-                appearance="same",
-                body=body,
-            )
-            project = make_dataset(Path(d) / body, cfg)
-            entries = yaml.safe_load(project.read_text())["videos"]
-            for e in entries:
-                video = project.parent / e["path"]
-                info = segment(video, Path(d) / body / "seg")
-                m = mask_metrics(info["masks"], project.parent / e["masks_gt"], 2)
-                iou = " / ".join(f"{m.iou[k]:.3f}" for k in sorted(m.iou))
-                rows.append(
-                    f"| synth {body} {e['id']} ({frames} frames, same appearance) | {iou} | "
-                    f"{m.idf1:.3f} | {m.id_switches} | {info['merged_rows'] // 2} |"
+        for body, appearance, settings in SYNTH:
+            for seed in seeds:
+                cfg = SynthConfig(
+                    agents=2,
+                    frames=frames,
+                    videos=2,
+                    width=256,
+                    height=256,
+                    seed=seed,
+                    appearance=appearance,
+                    body=body,
                 )
+                root = Path(d) / f"{body}_{appearance}_{seed}"
+                project = make_dataset(root, cfg)
+                for e in yaml.safe_load(project.read_text())["videos"]:
+                    video = project.parent / e["path"]
+                    info = segment(video, root / "seg", **settings)
+                    gt_path = project.parent / e["masks_gt"]
+                    m = mask_metrics(info["masks"], gt_path, 2)
+                    _, gt = read_masks(gt_path)
+                    own = np.stack(
+                        [m.per_frame_iou[:, g - 1, m.mapping[g] - 1] for g in (1, 2)], axis=1
+                    )
+                    kinds = frame_kinds(gt)
+                    by_kind = " | ".join(
+                        f"{own[sel].mean():.3f} ({sel.mean():.0%})" if sel.any() else "-"
+                        for sel in kinds.values()
+                    )
+                    iou = " / ".join(f"{m.iou[k]:.3f}" for k in sorted(m.iou))
+                    how = ", ".join(f"{k} {v}" for k, v in settings.items()) or "defaults"
+                    rows.append(
+                        f"| {body}, {appearance} look, seed {seed} {e['id']} ({how}) | {iou} | "
+                        f"{by_kind} | {m.idf1:.3f} | {m.id_switches} |"
+                    )
+                    print(rows[-1], flush=True)
     return rows
 
 
@@ -278,8 +314,10 @@ def main() -> None:
                 f"  {name}: timing {info['timing']}, merged rows {info['merged_rows']}", flush=True
             )
     synth = [
-        "| synthetic video | mean mask IoU per agent | IDF1 | ID switches | merged frames |",
-        "|---|---|---|---|---|",
+        f"| synthetic video ({args.synth_frames} frames) | mean mask IoU per agent "
+        "| IoU apart (share of frames) "
+        "| IoU touching | IoU one partly hidden | IDF1 | ID switches |",
+        "|---|---|---|---|---|---|---|",
         *(synth_rows(args.synth_frames) if args.synth_frames else []),
     ]
     load = os.getloadavg()

@@ -135,8 +135,10 @@ class SegmentConfig:
         its median), or ``video``, within the range only (e.g. when the rest of the file is
         lit or framed differently).
     polarity
-        ``light-on-dark`` (animals brighter than the background), ``dark-on-light``, or
-        ``auto`` (decided from the sampled frames).
+        ``light-on-dark`` (animals brighter than the background), ``dark-on-light``,
+        ``both`` (animals of both kinds, such as CalMS21's black and white mice: the absolute
+        difference from the background), or ``auto`` (the sign of the sampled frames'
+        stronger difference from the background; ``auto`` never picks ``both``).
     threshold
         Foreground threshold on the background difference (grey levels); ``None``: Otsu on
         the sampled frames (at least 4 noise standard deviations).
@@ -166,6 +168,11 @@ class SegmentConfig:
         How a blob shared by several agents is divided: ``gmm`` (EM on a Gaussian mixture
         of its pixels, started from the agents' predicted positions, each keeping its size)
         or ``watershed`` (seeded with the agents' predicted masks, following intensity edges).
+    split_thin
+        ``gmm`` only: parts of a shared blob thinner than this fraction of an animal length
+        (tails, legs, a wing edge: what an opening of that radius removes) are left out of
+        the mixture fit and then join the body they grow from, so that a tail lying far
+        from its body's centre does not pull the boundary; 0 fits every pixel.
     max_speed
         Motion gate: a detection farther than ``max_speed`` animal lengths (sqrt of the
         area) per frame from an agent's predicted position cannot continue that agent.
@@ -200,7 +207,7 @@ class SegmentConfig:
     background: Literal["median", "mog2"] = "median"
     background_frames: int = 24
     background_scope: Literal["file", "video"] = "file"
-    polarity: Literal["auto", "light-on-dark", "dark-on-light"] = "auto"
+    polarity: Literal["auto", "light-on-dark", "dark-on-light", "both"] = "auto"
     threshold: float | None = None
     low_threshold: float | None = None
     edge_fraction: float = 0.5
@@ -213,6 +220,7 @@ class SegmentConfig:
     animal_area: int | None = None
     min_area_fraction: float = 0.2
     split: Literal["gmm", "watershed"] = "gmm"
+    split_thin: float = 0.08
     max_speed: float = 1.5
     weight_distance: float = 1.0
     weight_iou: float = 1.0
@@ -258,6 +266,8 @@ class SegmentConfig:
             raise ValueError(f"edge_fraction: must be in [0, 1), got {self.edge_fraction}")
         if not 0 < self.min_area_fraction < 1:
             raise ValueError(f"min_area_fraction: must be in (0, 1), got {self.min_area_fraction}")
+        if not 0 <= self.split_thin < 0.5:
+            raise ValueError(f"split_thin: must be in [0, 0.5), got {self.split_thin}")
         if self.max_speed <= 0:
             raise ValueError(f"max_speed: must be positive, got {self.max_speed}")
         for name in ("weight_distance", "weight_iou", "weight_area", "relink_margin"):

@@ -2,7 +2,8 @@
 
 The model is fitted once per video from frames sampled across it (:func:`fit_background`):
 the per-pixel median is the background (animals move, so each pixel shows the arena in most
-samples), the polarity is the sign of difference with the stronger tail, the threshold is
+samples), the polarity is the sign of difference with the stronger tail (``both`` signs only
+when asked for), the threshold is
 Otsu's on the sampled differences (never below a noise floor), and the typical area of one
 animal is the median blob area in samples that show the expected number of separate blobs.
 
@@ -204,6 +205,8 @@ class BackgroundModel:
             bg = cv2.convertScaleAbs(bg, alpha=gain)
         if self.polarity == "light-on-dark":
             return cv2.subtract(gray, bg)
+        if self.polarity == "both":
+            return cv2.absdiff(gray, bg)
         return cv2.subtract(bg, gray)
 
     def _mog2_seeds(self, gray: np.ndarray) -> np.ndarray:
@@ -411,7 +414,9 @@ def _roi_image(height: int, width: int, roi: list[int] | None, roi_mask: Path | 
 
 def _auto_polarity(samples: np.ndarray, background: np.ndarray) -> str:
     sub = samples[:, ::2, ::2].astype(np.int16) - background[::2, ::2].astype(np.int16)
-    # The animals are the strong tail of the difference; noise is symmetric.
+    # The animals are the strong tail of the difference; noise is symmetric. ``both`` is never
+    # guessed: parts of the other sign (dark ears, light wings) are common on one animal,
+    # and no rule tried told them from animals of the other kind (notes on issue 4).
     pos = float(np.percentile(np.maximum(sub, 0), 99.9))
     neg = float(np.percentile(np.maximum(-sub, 0), 99.9))
     return "light-on-dark" if pos >= neg else "dark-on-light"

@@ -108,7 +108,7 @@ def contrast_core(mask: np.ndarray, gray: np.ndarray, polarity: str = "auto") ->
     if len(vals) < 5:
         return mask.copy()
     t = cv2.threshold(vals.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)[0]
-    if polarity == "auto":
+    if polarity in ("auto", "both"):  # per mask: a scene may hold animals of both kinds
         ring = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) & ~mask
         around = float(gray[ring].mean()) if ring.any() else float(vals.min())
         polarity = "light-on-dark" if float(vals.mean()) >= around else "dark-on-light"

@@ -227,6 +227,7 @@ def segment_video(
         weight_area=config.weight_area,
         max_missing=config.max_missing,
         split=config.split,
+        split_thin=config.split_thin,
     )
     video_info = probe(path, fps)
     n_hint = video_info.n_frames if stop is None else stop

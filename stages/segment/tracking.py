@@ -214,6 +214,7 @@ def split_gmm(
     blob_index: int,
     agents: list[tuple[int, float, float, np.ndarray, np.ndarray]],
     iterations: int = 5,
+    thin_radius: int = 0,
 ) -> tuple[list[Segment], list[np.ndarray]]:
     """Split a merged blob among agents by EM on a Gaussian mixture of its pixel coordinates.
 
@@ -233,6 +234,11 @@ def split_gmm(
         One ``(slot, cx, cy, cov, template_cov)`` per agent claiming the blob.
     iterations
         EM iterations.
+    thin_radius
+        Radius (px) of an opening of the blob: the mixture is fitted to, and labels, what
+        the opening keeps (the bodies), and the thin parts it removes (tails, legs) then
+        join the part they grow from. Not applied when the opening keeps under half the
+        blob. 0: every pixel.
 
     Returns
     -------
@@ -241,7 +247,13 @@ def split_gmm(
     covariances
         The fitted covariance of every agent (same order as ``agents``).
     """
-    ys, xs = np.nonzero(blob.mask)
+    body = blob.mask
+    if thin_radius > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * thin_radius + 1,) * 2)
+        opened = cv2.morphologyEx(as_u8(blob.mask), cv2.MORPH_OPEN, k) > 0
+        if opened.sum() >= 0.5 * blob.mask.sum():
+            body = opened
+    ys, xs = np.nonzero(body)
     pts = np.stack([xs + blob.x0, ys + blob.y0], axis=1).astype(float)
     # EM on a regular subsample is as good and much cheaper; labels use every pixel.
     fit = pts[:: max(1, len(pts) // 1500)]
@@ -307,9 +319,7 @@ def _reassign_orphans(blob: Blob, parts: list[Segment]) -> None:
     for i, p in enumerate(parts, start=1):
         lab[p.mask] = i
     orphan = blob.mask & (lab == 0)
-    for _ in range(50):
-        if not orphan.any():
-            break
+    while orphan.any():  # each pass reaches one pixel further; stops when none is reached
         grown = cv2.dilate(lab, _KERNEL3)
         fill = orphan & (grown > 0)
         if not fill.any():
@@ -360,6 +370,9 @@ class Tracker:
     split
         How merged blobs are divided: ``gmm`` (:func:`split_gmm`) or ``watershed``
         (:func:`split_seeded`).
+    split_thin
+        ``gmm``: opening radius, in animal lengths, of the bodies that the mixture is fitted
+        to (``thin_radius`` of :func:`split_gmm`).
     """
 
     def __init__(
@@ -373,9 +386,11 @@ class Tracker:
         weight_area: float = 0.5,
         max_missing: int = 25,
         split: str = "gmm",
+        split_thin: float = 0.0,
     ):
         self.n = n_agents
         self.split = split
+        self.split_thin = split_thin
         self._fitted_cov: dict[int, np.ndarray] = {}
         self.area = float(animal_area)
         self.length = math.sqrt(self.area)
@@ -487,7 +502,8 @@ class Tracker:
             cov = o.cov if o.cov is not None else _pixel_cov(o.mask)
             template = o.template_cov if o.template_cov is not None else cov
             agents.append((o.slot, pcx, pcy, cov, template))
-        parts, covs = split_gmm(blob, index, agents)
+        r = int(round(self.split_thin * self.length))
+        parts, covs = split_gmm(blob, index, agents, thin_radius=r)
         self._fitted_cov.update({o.slot: c for o, c in zip(owners, covs, strict=True)})
         return parts
 
@@ -659,8 +675,9 @@ def relink(
     mapping
         (F, N) int array: ``mapping[t, s]`` is the final slot (0-based) of provisional slot ``s``.
     swaps
-        ``(frame, permutation)`` for each applied swap: from ``frame`` on, provisional slot
-        ``s`` (after earlier swaps) becomes ``permutation[s]``.
+        ``(frame, permutation)`` for each applied swap: provisional slot ``s`` (after
+        earlier swaps) becomes ``permutation[s]``, from ``frame`` on after an episode, or in
+        ``frame`` alone for a frame inside one (by informative features).
     """
     n_frames, n = cx.shape
     mapping = np.tile(np.arange(n), (n_frames, 1))
@@ -669,13 +686,11 @@ def relink(
     cx, cy, features = cx.copy(), cy.copy(), features.copy()
     alone = groups < 0
     present = ~np.isnan(cx)
-    # Feature scales: typical frame-to-frame spread of each feature within one agent.
-    scale = np.ones(features.shape[2])
-    for d in range(features.shape[2]):
-        f = np.where(alone & present, features[:, :, d], np.nan)
-        dev = np.abs(np.diff(f, axis=0))
-        med = np.nanmedian(dev) if np.isfinite(dev).any() else np.nan
-        scale[d] = max(float(med) * 1.4826 * 3, 1e-6) if np.isfinite(med) else 1.0
+    scale, informative = _feature_scales(features, alone & present, window)
+    if not informative.any():
+        log.info("relink: no feature tells the animals apart; motion only, short episodes")
+    features = features[:, :, informative]
+    scale = scale[informative]
     episodes = _episodes(groups)
     swaps: list[tuple[int, tuple[int, ...]]] = []
     for members, start, end in episodes:
@@ -687,13 +702,18 @@ def relink(
         post = _window(alone, present, members, end + 1, +1, window)
         if pre is None or post is None:
             continue
+        short = end - start + 1 <= motion_frames
+        if not informative.any() and not short:
+            continue  # nothing to decide by
         cost = np.zeros((k, k))
         for a, sa in enumerate(members):
+            if not informative.any():
+                break
             fa = np.nanmedian(features[pre, sa], axis=0)
             for b, sb in enumerate(members):
                 fb = np.nanmedian(features[post, sb], axis=0)
                 cost[a, b] = float(np.nansum(np.abs(fa - fb) / scale))
-        if end - start + 1 <= motion_frames:
+        if short:
             gap = post[0] - pre[-1]
             for a, sa in enumerate(members):
                 p = pre[-2:] if len(pre) >= 2 else pre
@@ -702,16 +722,12 @@ def relink(
                 ex, ey = cx[pre[-1], sa] + vx * gap, cy[pre[-1], sa] + vy * gap
                 for b, sb in enumerate(members):
                     cost[a, b] += math.hypot(cx[post[0], sb] - ex, cy[post[0], sb] - ey) / length
-        rows, cols = linear_sum_assignment(cost)
-        keep = float(np.trace(cost))
-        best = float(cost[rows, cols].sum())
-        if np.array_equal(cols, np.arange(k)) or keep - best <= margin:
+        perm = _swap(cost, members, n, margin)
+        if perm is None:
             continue
-        # Post-episode slot members[cols[a]] is really the agent of pre-episode slot members[a].
-        perm = list(range(n))
-        for a, b in zip(rows, cols, strict=True):
-            perm[members[b]] = members[a]
         t = end + 1
+        if informative.any():
+            t = _swap_frame(features, pre, members, perm, start, end, scale)
         inv = np.argsort(perm)
         cx[t:] = cx[t:, inv]
         cy[t:] = cy[t:, inv]
@@ -722,8 +738,91 @@ def relink(
         groups[t:] = groups[t:, inv]
         mapping[t:] = np.asarray(perm)[mapping[t:]]
         swaps.append((t, tuple(perm)))
-        log.info("relinked slots %s at frame %d (cost %.2f -> %.2f)", members, t, keep, best)
+        log.info("relinked slots %s from frame %d", members, t)
     return mapping, swaps
+
+
+def _swap_frame(
+    features: np.ndarray,
+    pre: np.ndarray,
+    members: list[int],
+    perm: list[int],
+    start: int,
+    end: int,
+    scale: np.ndarray,
+) -> int:
+    """The frame inside an episode from which its slots are swapped by ``perm``.
+
+    Features that tell the animals apart also tell, frame by frame, which part of a split
+    blob is which. The swap is placed at the one change point that best fits those frames
+    (before it the slots match the animals seen before the episode, from it on they match
+    ``perm``); ``end + 1`` when the frames do not ask for an earlier one.
+    """
+    ref = {s: np.nanmedian(features[pre, s], axis=0) for s in members}
+    keep, swap = [], []
+    for t in range(start, end + 1):
+        f = features[t]
+        if np.isnan(f[members]).any():  # a member absent or unmeasured here
+            keep.append(0.0)
+            swap.append(0.0)
+            continue
+        keep.append(sum(float(np.sum(np.abs(ref[s] - f[s]) / scale)) for s in members))
+        swap.append(sum(float(np.sum(np.abs(ref[perm[s]] - f[s]) / scale)) for s in members))
+    # total cost of swapping from start + i: keep before, swap from there on
+    keep_before = np.concatenate([[0.0], np.cumsum(keep)])
+    swap_after = np.concatenate([np.cumsum(swap[::-1])[::-1], [0.0]])
+    return start + int(np.argmin(keep_before + swap_after))
+
+
+def _swap(cost: np.ndarray, members: list[int], n: int, margin: float) -> list[int] | None:
+    """Slot permutation that a (pre, post) cost matrix asks for, or ``None`` to keep slots.
+
+    Applied only when it is cheaper than keeping the slots by more than ``margin``.
+    Post slot ``members[b]`` is really the agent of pre slot ``members[a]`` for each
+    assigned pair ``(a, b)``.
+    """
+    rows, cols = linear_sum_assignment(cost)
+    if np.array_equal(cols, np.arange(len(members))):
+        return None
+    if float(np.trace(cost)) - float(cost[rows, cols].sum()) <= margin:
+        return None
+    perm = list(range(n))
+    for a, b in zip(rows, cols, strict=True):
+        perm[members[b]] = members[a]
+    return perm
+
+
+def _feature_scales(
+    features: np.ndarray, alone: np.ndarray, lag: int, min_ratio: float = 8.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per feature: how much it drifts within one agent, and whether it tells agents apart.
+
+    The drift is the robust spread of ``f(t + lag) - f(t)`` of one agent seen alone (posture
+    and lighting change between the windows that :func:`relink` compares). A feature is
+    informative when agents seen alone in the same frame differ by at least ``min_ratio``
+    times that drift: black and white synthetic mice differ by 15-25 drifts in brightness.
+    Same-looking animals differ by 1-3 in every feature, and matching them on features
+    swapped them on posture noise (synthetic mice, 3 of 6 videos). The shared fly videos'
+    male and female differ by about 5 in area and length, and a match on area made a wrong
+    swap on fly_pair_3000, hence the high bar. Both statistics are unaffected by identity
+    swaps of the provisional slots.
+    """
+    n_frames, n, dims = features.shape
+    scale = np.ones(dims)
+    informative = np.zeros(dims, bool)
+    lag = max(1, min(lag, n_frames - 1))
+    for d in range(dims):
+        f = np.where(alone, features[:, :, d], np.nan)
+        within = np.abs(f[lag:] - f[:-lag]).ravel() if n_frames > lag else np.array([])
+        between = [np.abs(f[:, a] - f[:, b]) for a in range(n) for b in range(a + 1, n)]
+        within = within[np.isfinite(within)]
+        between = np.concatenate(between) if between else np.array([])
+        between = between[np.isfinite(between)]
+        if len(within) < 10 or len(between) < 10:
+            continue
+        scale[d] = max(1.4826 * float(np.median(within)), 1e-6)
+        informative[d] = float(np.median(between)) >= min_ratio * scale[d]
+    return scale, informative
 
 
 def _episodes(groups: np.ndarray, max_gap: int = 2) -> list[tuple[set[int], int, int]]:

@@ -215,6 +215,26 @@ def test_synth_world_same_appearance_touching(tmp_path):
     assert m.id_switches == 0
 
 
+@pytest.mark.parametrize("polarity", ["auto", "both"])
+def test_a_dark_and_a_light_animal(tmp_path, polarity):
+    frames, labels = ellipse_world(n_frames=40, gap=30, floor=130)
+    light = labels == 2
+    frames[light] = np.clip(frames[light].astype(int) + 180, 0, 255).astype(np.uint8)
+    write_frames(tmp_path / "frames", frames)
+    segment = {"polarity": polarity}
+    manifest, out = run_segment(
+        write_project(tmp_path, {"v": tmp_path / "frames"}, segment=segment)
+    )
+    gt = tmp_path / "gt.parquet"
+    pq.write_table(masks_table("v", list(range(len(labels))), list(labels)), gt)
+    iou = mask_metrics(out / "v.masks.parquet", gt, 2).iou
+    if polarity == "auto":  # one sign (the stronger): the other animal is missed
+        assert manifest["info"]["polarity"] in ("light-on-dark", "dark-on-light")
+        assert min(iou.values()) < 0.1
+    else:
+        assert min(iou.values()) >= 0.9, iou
+
+
 def test_animal_appearing_later_is_absent_then_found(tmp_path):
     frames, labels = ellipse_world(n_frames=30, appear={2: 12}, gap=30)
     write_frames(tmp_path / "frames", frames)
@@ -333,6 +353,8 @@ def test_unreadable_video(tmp_path):
         ({"method": "background", "source": "x/{video}"}, "source"),
         ({"max_speed": 0}, "max_speed"),
         ({"split": "magic"}, "split"),
+        ({"split_thin": 0.7}, "split_thin"),
+        ({"polarity": "sideways"}, "polarity"),
         ({"bogus": 1}, "bogus"),
     ],
 )

@@ -1,0 +1,111 @@
+"""Splitting a shared blob, and revisiting identities after agents shared one (relink)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from stages.segment.background import Blob
+from stages.segment.tracking import _feature_scales, _pixel_cov, relink, split_gmm
+
+H, W = 80, 140
+
+
+def _full(part, shape=(H, W)) -> np.ndarray:
+    out = np.zeros(shape, bool)
+    out[part.y0 : part.y0 + part.mask.shape[0], part.x0 : part.x0 + part.mask.shape[1]] = part.mask
+    return out
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / (a | b).sum())
+
+
+def test_split_fits_the_bodies_and_gives_each_tail_to_its_own_body():
+    a = np.zeros((H, W), np.uint8)
+    b = np.zeros((H, W), np.uint8)
+    cv2.ellipse(a, (50, 40), (20, 9), 0, 0, 360, 1, -1)
+    cv2.line(a, (30, 40), (4, 62), 1, 2)  # a long thin tail, away from the other body
+    cv2.ellipse(b, (89, 40), (20, 9), 0, 0, 360, 1, -1)  # touching the first body
+    cv2.line(b, (109, 40), (136, 18), 1, 2)
+    b[a > 0] = 0
+    a, b = a > 0, b > 0
+    blob = Blob(0, 0, a | b)
+    body = np.zeros((H, W), np.uint8)
+    cov = _pixel_cov(cv2.ellipse(body, (50, 40), (20, 9), 0, 0, 360, 1, -1) > 0)
+    agents = [(1, 52.0, 40.0, cov, cov), (2, 87.0, 40.0, cov, cov)]
+    fitted, _ = split_gmm(blob, 0, agents, thin_radius=2)
+    got = {p.owner: _full(p) for p in fitted}
+    assert _iou(got[1], a) > 0.98 and _iou(got[2], b) > 0.98
+    assert not (got[1] & got[2]).any() and ((got[1] | got[2]) == (a | b)).all()
+    # Fitted to every pixel, the tails pull the mixture and the boundary into the bodies.
+    plain, _ = split_gmm(blob, 0, agents, thin_radius=0)
+    assert _iou(_full(next(p for p in plain if p.owner == 1)), a) < 0.96
+
+
+def _episode_tracks(n_frames=100, start=40, end=59, seed=0):
+    """Two agents walking apart along y, sharing a blob in frames start..end."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_frames, dtype=float)
+    cx = np.stack([50 + 0.5 * t, 50 + 0.5 * t], axis=1) + rng.normal(0, 0.3, (n_frames, 2))
+    cy = np.stack([np.full(n_frames, 40.0), np.full(n_frames, 80.0)], axis=1)
+    groups = np.full((n_frames, 2), -1)
+    groups[start : end + 1] = 0
+    return cx, cy, groups
+
+
+def test_relink_leaves_same_looking_animals_alone():
+    # Area, brightness and length differ by posture noise only: matching on them would
+    # swap identical animals at random after every encounter.
+    rng = np.random.default_rng(1)
+    cx, cy, groups = _episode_tracks()
+    feats = np.stack(
+        [rng.normal(500, 40, (100, 2)), rng.normal(90, 4, (100, 2)), rng.normal(40, 3, (100, 2))],
+        axis=2,
+    )
+    scale, informative = _feature_scales(feats, groups < 0, 25)
+    assert not informative.any()
+    for seed in range(5):
+        feats = np.random.default_rng(seed).normal(500, 40, (100, 2, 1))
+        mapping, swaps = relink(cx, cy, feats, groups, 20.0)
+        assert swaps == [] and (mapping == np.arange(2)).all()
+
+
+def test_relink_undoes_a_swap_where_it_happened_inside_the_episode():
+    # A black and a white animal: the tracker swapped their slots at frame 50, inside a
+    # 20-frame episode of one shared blob; brightness says so frame by frame.
+    rng = np.random.default_rng(2)
+    cx, cy, groups = _episode_tracks()
+    bright = np.stack([rng.normal(40, 3, 100), rng.normal(200, 3, 100)], axis=1)
+    area = rng.normal(500, 40, (100, 2))
+    feats = np.stack([area, bright], axis=2)
+    feats[50:] = feats[50:, ::-1]
+    cx[50:], cy[50:] = cx[50:, ::-1], cy[50:, ::-1]
+    _, informative = _feature_scales(feats, groups < 0, 25)
+    assert list(informative) == [False, True]
+    mapping, swaps = relink(cx, cy, feats, groups, 20.0)
+    assert swaps == [(50, (1, 0))]
+    assert (mapping[:50] == [0, 1]).all() and (mapping[50:] == [1, 0]).all()
+    final = np.empty((100, 2))
+    np.put_along_axis(final, mapping, feats[:, :, 1], axis=1)  # final slot of each reading
+    assert (final[:, 0] < 100).all() and (final[:, 1] > 100).all()
+
+
+@pytest.mark.parametrize("swapped", [True, False])
+def test_relink_uses_motion_across_a_short_crossing(swapped):
+    # Identical animals cross head on; a 4-frame merge; only their motion tells them apart.
+    n = 64
+    t = np.arange(n, dtype=float)
+    cx = np.stack([10 + 5 * t, 330 - 5 * t], axis=1)  # they meet at frame 32
+    cy = np.full((n, 2), 50.0)
+    groups = np.full((n, 2), -1)
+    groups[30:34] = 0
+    if swapped:
+        cx[34:] = cx[34:, ::-1]
+    feats = np.random.default_rng(3).normal(500, 40, (n, 2, 1))
+    mapping, swaps = relink(cx, cy, feats, groups, 10.0)
+    if swapped:
+        assert swaps == [(34, (1, 0))] and (mapping[34:] == [1, 0]).all()
+    else:
+        assert swaps == [] and (mapping == [0, 1]).all()
