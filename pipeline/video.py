@@ -79,7 +79,7 @@ class Clip:
 VideoSource = str | Path | Clip
 
 
-def _split(src: VideoSource) -> tuple[Path, int, int | None]:
+def source_range(src: VideoSource) -> tuple[Path, int, int | None]:
     """The file, and the absolute frame range that a source covers."""
     if isinstance(src, Clip):
         return src.path, src.start, src.stop
@@ -204,7 +204,7 @@ def iter_frames(
     -----
     Memory does not grow with the video's length.
     """
-    path, offset, end = _split(path)
+    path, offset, end = source_range(path)
     last = None if stop is None else offset + stop
     if end is not None:
         last = end if last is None else min(last, end)
@@ -361,7 +361,7 @@ def sample_frames(path: VideoSource, n: int, gray: bool = True) -> np.ndarray:
 
     info = probe(path)
     total = info.n_frames if info.n_frames > 0 else count_frames(path)
-    path, offset, _ = _split(path)
+    path, offset, _ = source_range(path)
     if total <= 0:
         raise VideoError(f"{path}: video has no frames")
     idx = [offset + int(i) for i in np.unique(np.linspace(0, total - 1, min(n, total)).round())]

@@ -238,6 +238,12 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
                     v.id,
                     100 * m.agreement,
                 )
+    elif ctx.config.match_agents:
+        notes.append(
+            f"ground-truth agents ({len(names)}: {', '.join(names)}) outnumber the "
+            f"{len(agents)} mask slots: not matched to slots, so each video's targets keep "
+            "their own agent order"
+        )
     use_kp = ctx.config.keypoints
     heat = {v.id: ctx.read_frame("heatmaps", "", v.id) for v in gt_videos} if use_kp else {}
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import shutil
-from pathlib import Path
 
 import torch
 
@@ -24,7 +23,7 @@ from pipeline.store import (
     hash_file,
     hash_text,
 )
-from pipeline.video import Clip
+from pipeline.video import source_range
 from stages.discover import weight_files
 from stages.discover.data import VideoSource, build_training_data
 from stages.discover.train import json_config, local_batch_size, model_file, train
@@ -36,7 +35,7 @@ def data_fingerprint(sources: list[VideoSource], n_agents: int) -> str:
     """Identifies the training data: mask contents, video file identity and agent count."""
     parts = []
     for s in sources:
-        st = (s.video.path if isinstance(s.video, Clip) else Path(s.video)).stat()
+        st = source_range(s.video)[0].stat()
         parts.append([s.video_id, str(s.video), st.st_size, st.st_mtime_ns, hash_file(s.masks)])
         if s.tracks is not None:
             parts[-1].append(hash_file(s.tracks))

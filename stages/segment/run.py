@@ -26,7 +26,7 @@ from pipeline.masks import (
 )
 from pipeline.progress import progress
 from pipeline.stage import StageContext
-from pipeline.video import Clip, iter_frames, prefetch, probe
+from pipeline.video import iter_frames, prefetch, probe, source_range
 from stages.segment import RELINKED, SegmentConfig
 from stages.segment.background import SegmentError, fit_background
 from stages.segment.heading import heading_lag
@@ -197,8 +197,8 @@ def segment_video(
     """
     t_start = time.perf_counter()
     background_from = path
-    if isinstance(path, Clip) and config.background_scope == "file":
-        background_from = path.path
+    if config.background_scope == "file":  # a frame range's whole file
+        background_from = source_range(path)[0]
     model = fit_background(
         background_from,
         n_agents,

@@ -258,6 +258,20 @@ def test_gt_agents_are_matched_to_each_videos_mask_slots(tmp_path, match):
         assert kp > 1.0 and cen > 1.0  # the regression predicts the other animal
 
 
+def test_more_gt_agents_than_slots_are_not_matched_and_the_report_says_so(tmp_path):
+    torch.set_num_threads(1)
+    path = project(tmp_path)
+    for v in ("v0", "v1", "v2"):
+        gt = tmp_path / "gt" / f"{v}.parquet"
+        df = pd.read_parquet(gt)
+        third = df[df.agent == 1].assign(agent=3, x=lambda d: d.x + 3.0)  # a third animal
+        pd.concat([df, third]).to_parquet(gt)
+    run_stages(path, STAGES)
+    report = (tmp_path / "work" / "evaluate" / "report.html").read_text()
+    assert "ground-truth agents (3: 1, 2, 3) outnumber the 2 mask slots: not matched" in report
+    assert "matched to mask slots (" not in report
+
+
 def test_match_gt_agents_votes_by_nearest_centroid():
     from evaluation.regression import match_gt_agents
 

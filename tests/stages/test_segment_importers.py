@@ -266,3 +266,15 @@ def test_colour_label_png_and_empty_source_are_errors(world, tmp_path):
         cv2.imwrite(str(tmp_path / "empty" / f"{t:05d}.png"), np.zeros(labels.shape[1:], np.uint8))
     with pytest.raises(MaskImportError, match="no object"):
         run_import(tmp_path, video, "label-png", tmp_path / "empty")
+
+
+def test_masks_beyond_the_end_of_the_video_are_an_error(world, tmp_path):
+    _, _, labels = world
+    frames, _ = ellipse_world(n_frames=N_FRAMES)
+    short = write_frames(tmp_path / "short", frames[:12])  # the video lost its last 4 frames
+    folder = tmp_path / "labels"
+    folder.mkdir()
+    for t, lab in enumerate(labels):
+        cv2.imwrite(str(folder / f"{t:05d}.png"), lab)
+    with pytest.raises(MaskImportError, match=r"frames 12-15 outside the video's 12 frames"):
+        run_import(tmp_path, short, "label-png", folder)
