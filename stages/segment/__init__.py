@@ -134,6 +134,12 @@ class SegmentConfig:
         arena; a short range in which the animals hardly move would otherwise leave them in
         its median), or ``video``, within the range only (e.g. when the rest of the file is
         lit or framed differently).
+    heading_context
+        For a video that is a frame range of its file: up to this many frames of the file
+        before and after the range are segmented and tracked too, then dropped, so that the
+        head/tail sign of a range is voted on the whole of each run of motion it belongs to
+        (animals that court or turn in a short range can move backwards for all of it).
+        0: the range alone.
     polarity
         ``light-on-dark`` (animals brighter than the background), ``dark-on-light``,
         ``both`` (animals of both kinds, such as CalMS21's black and white mice: the absolute
@@ -207,6 +213,7 @@ class SegmentConfig:
     background: Literal["median", "mog2"] = "median"
     background_frames: int = 24
     background_scope: Literal["file", "video"] = "file"
+    heading_context: int = 1000
     polarity: Literal["auto", "light-on-dark", "dark-on-light", "both"] = "auto"
     threshold: float | None = None
     low_threshold: float | None = None
@@ -237,6 +244,8 @@ class SegmentConfig:
             raise ValueError("source: only for the importers (deva, sam2, coco-rle, label-png)")
         if self.source is not None and not self.source.strip():
             raise ValueError("source: must not be empty")
+        if self.heading_context < 0:
+            raise ValueError(f"heading_context: must be >= 0, got {self.heading_context}")
         if self.background_frames < 3:
             raise ValueError(f"background_frames: need at least 3, got {self.background_frames}")
         for name in ("threshold", "low_threshold"):

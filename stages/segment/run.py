@@ -26,7 +26,7 @@ from pipeline.masks import (
 )
 from pipeline.progress import progress
 from pipeline.stage import StageContext
-from pipeline.video import iter_frames, prefetch, probe, source_range
+from pipeline.video import Clip, iter_frames, prefetch, probe, source_range
 from stages.segment import RELINKED, SegmentConfig
 from stages.segment.background import SegmentError, fit_background
 from stages.segment.heading import heading_lag
@@ -196,6 +196,7 @@ def segment_video(
     A dict of run facts for the manifest, plus ``"tracks"``: the tracks table.
     """
     t_start = time.perf_counter()
+    source, skip, keep = _with_context(path, config.heading_context if stop is None else 0)
     background_from = path
     if config.background_scope == "file":  # a frame range's whole file
         background_from = source_range(path)[0]
@@ -229,7 +230,7 @@ def segment_video(
         split=config.split,
         split_thin=config.split_thin,
     )
-    video_info = probe(path, fps)
+    video_info = probe(source, fps)
     n_hint = video_info.n_frames if stop is None else stop
     t_fit = time.perf_counter()
     spool = _ProvisionalMasks(work_dir, video_id, model.height, model.width, n_agents)
@@ -241,7 +242,7 @@ def segment_video(
     cv2.setNumThreads(1)
     try:
         expected = 0
-        frames = iter_frames(path, stop=stop, gray=True, on_mismatch=config.frame_count_check)
+        frames = iter_frames(source, stop=stop, gray=True, on_mismatch=config.frame_count_check)
         for i, gray in progress(prefetch(frames), desc=f"segment {video_id}", total=n_hint):
             if i != expected:
                 raise SegmentError(f"{path}: frame {i} arrived after frame {expected - 1}")
@@ -306,7 +307,9 @@ def segment_video(
         t_relink = time.perf_counter()
         with masks_writer() as writer:
             for batch in spool.batches():
-                writer.write(_remap_batch(batch, mapping))
+                table = _in_range(_remap_batch(batch, mapping), skip, keep)
+                if table.num_rows:
+                    writer.write(table)
         rows = TrackRows(video_id, heading_lag(video_info.fps))
         for t, row in enumerate(shapes):
             final = [None] * n_agents
@@ -319,7 +322,8 @@ def segment_video(
     finally:
         cv2.setNumThreads(cv_threads)
         spool.remove()
-    tracks = rows.table()
+    tracks = _in_range(rows.table(), skip, keep)
+    n_frames = n_frames - skip if keep is None else min(keep, n_frames - skip)
     flags = tracks.column("flags").to_numpy()
     t_end = time.perf_counter()
     return {
@@ -341,6 +345,41 @@ def segment_video(
             "write_s": round(t_end - t_relink, 3),
         },
     }
+
+
+def _with_context(path, context: int):
+    """What to read for ``path``: a frame range widened by ``context`` frames each side.
+
+    Returns the source to read, the frames read before the range, and the range's length
+    (``None``: to the end of the file). Anything but a frame range is read as it is.
+    """
+    if not isinstance(path, Clip) or context == 0:
+        return path, 0, None
+    start = max(0, path.start - context)
+    stop = None
+    if path.stop is not None:
+        stop = path.stop + context
+        n_file = probe(path.path).n_frames  # the container's count: past it, read to the end
+        if n_file <= 0 or stop >= n_file:
+            stop = None
+    keep = None if path.stop is None else path.stop - path.start
+    return Clip(path.path, start, stop), path.start - start, keep
+
+
+def _in_range(table: pa.Table, skip: int, keep: int | None) -> pa.Table:
+    """Rows of frames ``skip <= frame < skip + keep``, renumbered from 0 (context dropped)."""
+    if skip == 0 and keep is None:
+        return table
+    import pyarrow.compute as pc
+
+    frame = table.column("frame")
+    inside = pc.greater_equal(frame, skip)
+    if keep is not None:
+        inside = pc.and_(inside, pc.less(frame, skip + keep))
+    table = table.filter(inside)
+    i = table.schema.get_field_index("frame")
+    shifted = pc.subtract(table.column("frame"), pa.scalar(skip, table.schema.field(i).type))
+    return table.set_column(i, table.schema.field(i), shifted)
 
 
 def _remap_batch(batch: pa.RecordBatch, mapping: np.ndarray) -> pa.Table:

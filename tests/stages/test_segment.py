@@ -150,6 +150,38 @@ def test_frame_range_of_a_video_is_segmented_as_its_own_video(pass_by, tmp_path)
     assert min(m.iou.values()) >= 0.9, m.iou
 
 
+@pytest.mark.parametrize("context", [1000, 0])
+def test_heading_of_a_frame_range_is_voted_on_its_whole_run(tmp_path, context):
+    # One animal walks 30 frames towards +x, then backs off for 18: the range [30, 48) alone
+    # only ever moves backwards, and its own vote would turn head and tail round.
+    # It backs off sideways, off its earlier path, so that the background median is clean.
+    rng = np.random.default_rng(0)
+    path = [(30 + 4 * t, 40) for t in range(30)]
+    path += [(146 - 3 * (t - 29), 40 + 3 * (t - 29)) for t in range(30, 48)]
+    frames = []
+    for x, y in path:
+        img = np.full((H, 200), 160.0) + rng.normal(0, 3, (H, 200))
+        cv2.ellipse(img, (x, y), (18, 8), 0, 0, 360, 70, -1)
+        frames.append(np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2))
+    video = write_frames(tmp_path / "frames", np.stack(frames))
+    segment = {"heading_context": context}
+    project = write_project(
+        tmp_path, {"v": video}, agents=1, segment=segment, v={"frames": [30, 48]}
+    )
+    manifest, out = run_segment(project)
+    assert manifest["info"]["frames"] == 18
+    tracks = pq.read_table(out / "v.tracks.parquet").to_pandas()
+    assert list(tracks.frame) == list(range(18))
+    assert (tracks.cx.diff().dropna() < 0).all()  # backing off, in the range's own rows
+    facing = np.cos(tracks.heading.to_numpy())
+    if context:  # the run began 30 frames earlier, walking forwards
+        assert (facing > 0.95).all()
+    else:
+        assert (facing < -0.95).all()
+    _, maps = read_masks(out / "v.masks.parquet")
+    assert maps.shape[0] == 18 and (maps[0] > 0).sum() == tracks.area.iloc[0]
+
+
 @pytest.mark.parametrize("scope", ["file", "video"])
 def test_background_of_a_still_frame_range_comes_from_the_whole_file(tmp_path, scope):
     frames, labels = ellipse_world(n_frames=40)
