@@ -245,19 +245,20 @@ def synth_rows(frames: int, seeds: tuple[int, ...] = (0, 1)) -> list[str]:
 
 
 NOTES = """\
-Notes. Synthetic world (defaults since 2026-12-15: bodies keep apart by their width profile,
-pressing in a little during contact and overlapping in attacks and mounts; ears and tail of
-the same-appearance mouse darker than the floor): the animals still touch in about 60-67% of
-frames. What keeps the figures below the issue's 0.9 / 0.99 is the mount bout (10-12% of a
-300-frame clip, 5-8% of 900 frames): the mounted animal's visible part is a sliver that no
-background split recovers (IoU 0.1-0.5 there, unmatched at IoU 0.5 for IDF1); an attack
-tussle can swap the two identical animals inside a merged blob, and same-looking animals
-carry no appearance cue to relink them: the relinker's area / brightness / length cues then
-decide on posture noise (synth00 at 900 frames: IoU 0.54, IDF1 0.59 from two swaps).
-Thin tail tips and blurred edges cap the IoU of a separate animal at about 0.93. Synthetic
-flies score lower still: their light wings are the opposite polarity of their dark bodies. Throughput on this shared machine is dominated by
-contention (load average well above the 2 cores); decode-only and segmentation were timed
-back to back in one process.
+Notes. Synthetic world: bodies keep apart by their width profile, pressing in a little
+during contact and overlapping in attacks and mounts; the same-look mouse has ears and tail
+darker than the floor. Frame kinds: *apart*, *touching* (the ground-truth masks share an
+edge, neither animal hidden) and *one partly hidden* (an animal's visible area is under 80%
+of its median: mounts, attacks); the IoU of each kind is the mean over both animals of
+their own slot's IoU. What keeps the figures below the issue's 0.9 / 0.99: the partly
+hidden frames (7-21% of a clip, IoU 0.19-0.63; the mounted animal's visible part is a
+sliver that the split does not recover, and IDF1 counts it unmatched below IoU 0.5), and
+the touching frames (IoU 0.84-0.90 for mice: the boundary between two bodies of one colour
+comes from shape alone). Apart, a mouse scores 0.92-0.96 (thin tail tips and blurred
+edges). Synthetic flies score lower: their light wings are the opposite polarity of their
+dark bodies and are lost to the background. The different-look mice (one black, one white)
+need `polarity: both`: with `auto` one of the two is never found (IoU 0.00).
+Throughput: decode-only and segmentation alternate in one process on the shared machine.
 """
 
 
