@@ -51,9 +51,13 @@ ANNOTATOR_KEY = "annotator-id_0"
 FPS = 30.0
 FILES = {"train": "calms21_task1_train.json", "test": "calms21_task1_test.json"}
 PAPER_STAGES = {
-    "discover": {"keypoints": 10, "image_size": 256, "frame_gap": 6, "batch_size": 5, "lr": 0.001}
+    # CalMS21 films a black resident with a white intruder: with one polarity, the
+    # background segmenter would find only one of them.
+    "segment": {"polarity": "both"},
+    "discover": {"keypoints": 10, "image_size": 256, "frame_gap": 6, "batch_size": 5, "lr": 0.001},
 }
-"""The B-KinD-multi paper's CalMS21 settings (K=10, 256 px, frame gap 6, batch 5, lr 1e-3)."""
+"""The B-KinD-multi paper's CalMS21 settings (K=10, 256 px, frame gap 6, batch 5, lr 1e-3), and
+segmentation of animals of both kinds (a black and a white mouse)."""
 
 
 @dataclass

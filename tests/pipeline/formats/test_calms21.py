@@ -65,6 +65,7 @@ def test_import_calms21_project(calms, tmp_path):
     doc = yaml.safe_load(import_calms21(root, out).read_text())
     assert doc["agents"] == 2
     assert doc["stages"] == PAPER_STAGES
+    assert doc["stages"]["segment"] == {"polarity": "both"}  # a black and a white mouse
     assert doc["stages"]["discover"] == {
         "keypoints": 10,
         "image_size": 256,
@@ -102,9 +103,10 @@ def test_import_calms21_project(calms, tmp_path):
 def test_import_validates_with_load_project(calms, tmp_path):
     from pipeline.config import load_project
     from stages.discover import STAGE as DISCOVER
+    from stages.segment import STAGE as SEGMENT
 
     root, _, _ = calms
-    project = load_project(import_calms21(root, tmp_path / "proj"), stages=[DISCOVER])
+    project = load_project(import_calms21(root, tmp_path / "proj"), stages=[SEGMENT, DISCOVER])
     assert len(project.videos) == 3 and project.agents == 2
     assert [v.split for v in project.videos].count("test") == 1
     assert all(v.labels is not None and v.keypoints_gt is not None for v in project.videos)
