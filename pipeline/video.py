@@ -447,7 +447,7 @@ def key_frame_plan(
         runs.append(run)
         back = max([k for k in keys if k <= max(0, first - SEEK_BACKOFF)], default=0)
         cost += first - back + run[-1] - first + 1
-    return runs if cost < 0.5 * hi else None
+    return runs if cost < 0.8 * hi else None
 
 
 def _read_plan(cap, runs: list[list[int]], code: int) -> np.ndarray | None:
