@@ -22,7 +22,9 @@ sign nearest the previous run's last heading, when there is one.
 
 On the issue-10 fly videos this agreed with the ground-truth head direction in 99.5-99.8% of
 frames. It is motion-based: an animal that walks backwards for a whole run, or one that only
-ever stands still, gets the wrong (or an arbitrary) sign.
+ever stands still, gets the wrong (or an arbitrary) sign. A short frame range is most at risk
+(a courting fly backed off for all 220 frames of one), so the segment stage tracks up to
+``heading_context`` frames of the file on each side of a range and votes on whole runs.
 """
 
 from __future__ import annotations
