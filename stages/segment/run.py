@@ -171,7 +171,9 @@ def segment_video(
     Parameters
     ----------
     path
-        Video file or frame folder.
+        Video file or frame folder, or a frame range of one (:class:`pipeline.video.Clip`:
+        tracked with ``config.heading_context`` frames of its file each side, which are
+        dropped from the outputs).
     video_id
         Id written into every row.
     n_agents

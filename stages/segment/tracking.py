@@ -675,9 +675,9 @@ def relink(
     mapping
         (F, N) int array: ``mapping[t, s]`` is the final slot (0-based) of provisional slot ``s``.
     swaps
-        ``(frame, permutation)`` for each applied swap: provisional slot ``s`` (after
-        earlier swaps) becomes ``permutation[s]``, from ``frame`` on after an episode, or in
-        ``frame`` alone for a frame inside one (by informative features).
+        ``(frame, permutation)`` for each applied swap: from ``frame`` on, provisional slot
+        ``s`` (after earlier swaps) becomes ``permutation[s]``. ``frame`` is the first after
+        the episode, or the frame inside it where informative features place the swap.
     """
     n_frames, n = cx.shape
     mapping = np.tile(np.arange(n), (n_frames, 1))
@@ -706,13 +706,12 @@ def relink(
         if not informative.any() and not short:
             continue  # nothing to decide by
         cost = np.zeros((k, k))
-        for a, sa in enumerate(members):
-            if not informative.any():
-                break
-            fa = np.nanmedian(features[pre, sa], axis=0)
-            for b, sb in enumerate(members):
-                fb = np.nanmedian(features[post, sb], axis=0)
-                cost[a, b] = float(np.nansum(np.abs(fa - fb) / scale))
+        if informative.any():
+            for a, sa in enumerate(members):
+                fa = np.nanmedian(features[pre, sa], axis=0)
+                for b, sb in enumerate(members):
+                    fb = np.nanmedian(features[post, sb], axis=0)
+                    cost[a, b] = float(np.nansum(np.abs(fa - fb) / scale))
         if short:
             gap = post[0] - pre[-1]
             for a, sa in enumerate(members):
