@@ -192,6 +192,7 @@ def frame_kinds(gt: np.ndarray) -> dict[str, np.ndarray]:
 
 SYNTH = [  # (body, appearance, segment settings)
     ("mouse", "same", {}),
+    ("mouse", "same", {"split_thin": 0.08}),
     ("fly", "same", {}),
     ("mouse", "different", {"polarity": "both"}),
 ]

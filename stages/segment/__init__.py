@@ -178,7 +178,10 @@ class SegmentConfig:
         ``gmm`` only: parts of a shared blob thinner than this fraction of an animal length
         (tails, legs, a wing edge: what an opening of that radius removes) are left out of
         the mixture fit and then join the body they grow from, so that a tail lying far
-        from its body's centre does not pull the boundary; 0 fits every pixel.
+        from its body's centre does not pull the boundary; 0 (the default) fits every
+        pixel. 0.08 helped synthetic tailed mice (IDF1 0.923 -> 0.955) but hurt the shared
+        fly videos, whose wings it cuts off (centered_pair mask-centroid %-MSE 0.075 ->
+        0.083), so it is opt-in.
     max_speed
         Motion gate: a detection farther than ``max_speed`` animal lengths (sqrt of the
         area) per frame from an agent's predicted position cannot continue that agent.
@@ -227,7 +230,7 @@ class SegmentConfig:
     animal_area: int | None = None
     min_area_fraction: float = 0.2
     split: Literal["gmm", "watershed"] = "gmm"
-    split_thin: float = 0.08
+    split_thin: float = 0.0
     max_speed: float = 1.5
     weight_distance: float = 1.0
     weight_iou: float = 1.0
