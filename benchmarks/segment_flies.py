@@ -254,7 +254,7 @@ of its median: mounts, attacks); the IoU of each kind is the mean over both anim
 their own slot's IoU. What keeps the figures below the issue's 0.9 / 0.99: the partly
 hidden frames (7-21% of a clip, IoU 0.19-0.63; the mounted animal's visible part is a
 sliver that the split does not recover, and IDF1 counts it unmatched below IoU 0.5), and
-the touching frames (IoU 0.84-0.90 for mice: the boundary between two bodies of one colour
+the touching frames (IoU 0.83-0.90 for mice: the boundary between two bodies of one colour
 comes from shape alone). Apart, a mouse scores 0.92-0.96 (thin tail tips and blurred
 edges). Synthetic flies score lower: their light wings are the opposite polarity of their
 dark bodies and are lost to the background. The different-look mice (one black, one white)
