@@ -13,6 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ORDER = [
     "demo",
     "real_flies",
+    "real_flies_check",
     "fly_projects",
     "synth",
     "segment",

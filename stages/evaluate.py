@@ -62,9 +62,12 @@ class EvaluateConfig:
         ``discover`` and ``heatmaps`` upstreams, e.g. for a run on ground-truth keypoints.
     match_agents
         Before the regression, match each video's ground-truth agents to its mask slots
-        (:func:`evaluation.regression.match_gt_agents`), so the targets of every video are in
-        slot order; mask slots are numbered per video. ``False``: the ground truth's own
-        agent order.
+        (:func:`evaluation.regression.match_gt_agents`) and renumber the slots (masks and
+        keypoints) in the ground truth's agent order. Mask slots are numbered per video, so
+        without this a regression fitted on one video's slot order is applied to another's;
+        and with it, each input slot holds the same animal (or role) in every video, which
+        matters when the animals differ (a male and a female fly). ``False``: the slots as
+        they are.
     """
 
     regression: bool = True
@@ -219,17 +222,21 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
     agents = list(range(1, ctx.project.agents + 1))
     tracks = {v.id: ctx.read_frame("segment", "tracks", v.id) for v in gt_videos}
     names = sorted({str(a) for t in gts.values() for a in t["agent"]})
+    renumber: dict[str, dict[int, int]] = {}
     if ctx.config.match_agents and len(names) <= len(agents):
-        # Rename each video's GT agents after their matched slot, so the targets of every
-        # video are in the same (slot) order.
+        # Renumber each video's slots in its GT agents' order: input slot k then follows the
+        # same animal (GT agent) in every video, and the targets keep their own order.
         for v in gt_videos:
             m = match_gt_agents(gts[v.id], tracks[v.id], agents, source=str(v.keypoints_gt))
-            rename = {g: f"slot {slot}" for g, slot in m.slot_of.items()}
-            gts[v.id] = gts[v.id].assign(agent=gts[v.id]["agent"].astype(str).map(rename))
+            owned = [m.slot_of[g] for g in names if g in m.slot_of]
+            order_slots = owned + [a for a in agents if a not in owned]
+            renumber[v.id] = {old: new for new, old in enumerate(order_slots, start=1)}
+            tracks[v.id] = tracks[v.id].assign(agent=tracks[v.id]["agent"].map(renumber[v.id]))
             order = ", ".join(f"{g} -> slot {s}" for g, s in sorted(m.slot_of.items()))
             notes.append(
                 f"{v.id}: ground-truth agents matched to mask slots ({order}; agreement "
-                f"{m.agreement:.1%} of {m.frames} frames)"
+                f"{m.agreement:.1%} of {m.frames} frames); the slots are renumbered in the "
+                "ground truth's agent order for the regression"
             )
             if m.agreement < 0.9:
                 logger.warning(
@@ -246,6 +253,9 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
         )
     use_kp = ctx.config.keypoints
     heat = {v.id: ctx.read_frame("heatmaps", "", v.id) for v in gt_videos} if use_kp else {}
+    for vid, table in heat.items():
+        if vid in renumber:
+            heat[vid] = table.assign(agent=table["agent"].map(renumber[vid]))
 
     def pairs(tables):
         found = {(a, k) for t in tables for a, k in zip(t["agent"], t["keypoint"], strict=True)}
