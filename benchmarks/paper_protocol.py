@@ -173,7 +173,12 @@ def protocol(
 
 
 def fmt(x: float | None, digits: int = 3) -> str:
-    return "-" if x is None or x != x else f"{x:.{digits}f}"
+    """``digits`` decimals; small values (a good %-MSE) to ``digits`` significant digits."""
+    if x is None or x != x:
+        return "-"
+    if x != 0 and abs(x) < 10.0 ** (1 - digits):  # would print as 0.00x or 0.000
+        return f"{x:.{digits}g}"
+    return f"{x:.{digits}f}"
 
 
 def print_tables(rows: list[dict], dataset: str | None, out=None) -> None:
