@@ -275,7 +275,8 @@ def segment_video(
                 bright = float(gray[seg.y0 : y1, seg.x0 : x1][seg.mask].mean())
                 ff.append((shape.area, bright, shape.major))
                 fg.append(o.group)
-            spool.add(i, placed)
+            if i >= skip and (keep is None or i < skip + keep):  # context frames: no masks
+                spool.add(i, placed)
             shapes.append(row)
             cx.append(fx)
             cy.append(fy)
