@@ -687,7 +687,8 @@ def relink(
     alone = groups < 0
     present = ~np.isnan(cx)
     scale, informative = _feature_scales(features, alone & present, window)
-    if not informative.any():
+    use_features = bool(informative.any())
+    if not use_features:
         log.info("relink: no feature tells the animals apart; motion only, short episodes")
     features = features[:, :, informative]
     scale = scale[informative]
@@ -703,10 +704,10 @@ def relink(
         if pre is None or post is None:
             continue
         short = end - start + 1 <= motion_frames
-        if not informative.any() and not short:
+        if not use_features and not short:
             continue  # nothing to decide by
         cost = np.zeros((k, k))
-        if informative.any():
+        if use_features:
             for a, sa in enumerate(members):
                 fa = np.nanmedian(features[pre, sa], axis=0)
                 for b, sb in enumerate(members):
@@ -725,7 +726,7 @@ def relink(
         if perm is None:
             continue
         t = end + 1
-        if informative.any():
+        if use_features:
             t = _swap_frame(features, pre, members, perm, start, end, scale)
         inv = np.argsort(perm)
         cx[t:] = cx[t:, inv]
