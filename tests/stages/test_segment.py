@@ -386,6 +386,7 @@ def test_unreadable_video(tmp_path):
         ({"max_speed": 0}, "max_speed"),
         ({"split": "magic"}, "split"),
         ({"split_thin": 0.7}, "split_thin"),
+        ({"heading_context": -1}, "heading_context"),
         ({"polarity": "sideways"}, "polarity"),
         ({"bogus": 1}, "bogus"),
     ],
