@@ -18,6 +18,7 @@ from typing import Any, Literal
 
 import yaml
 
+from pipeline.errors import BkindError
 from pipeline.video import Clip
 
 VIDEO_ID_RE = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9._-]*$")
@@ -25,7 +26,7 @@ SPLITS = ("train", "test")
 DEVICES = ("auto", "cpu", "cuda")
 
 
-class ProjectError(ValueError):
+class ProjectError(BkindError):
     """A project file (or a stage section in it) is invalid."""
 
 

@@ -23,6 +23,7 @@ from typing import Any
 
 from pipeline import __version__
 from pipeline.config import Project, ProjectError, VideoSpec, config_dict, stage_config
+from pipeline.errors import BkindError
 from pipeline.stage import Stage, StageContext
 from pipeline.store import (
     MANIFEST_SCHEMA_VERSION,
@@ -39,7 +40,7 @@ from pipeline.store import (
 log = logging.getLogger(__name__)
 
 
-class RunError(RuntimeError):
+class RunError(BkindError, RuntimeError):
     """A requested run cannot proceed (e.g. an upstream stage is missing or stale)."""
 
 

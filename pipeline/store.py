@@ -21,6 +21,8 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline.errors import BkindError
+
 MANIFEST_SCHEMA_VERSION = 1
 _HASH_CHUNK = 1 << 20
 
@@ -35,7 +37,7 @@ def _current_umask() -> int:
 _FILE_MODE = 0o666 & ~_current_umask()
 
 
-class ArtifactError(ValueError):
+class ArtifactError(BkindError):
     """An artifact is missing, unreadable or does not match its declared schema."""
 
 

@@ -28,6 +28,7 @@ from typing import Literal
 
 import numpy as np
 
+from pipeline.errors import BkindError
 from pipeline.keyframes import key_frames
 
 log = logging.getLogger(__name__)
@@ -36,7 +37,7 @@ FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".wmv")
 
 
-class VideoError(ValueError):
+class VideoError(BkindError):
     """A video cannot be opened or decoded."""
 
 

@@ -6,6 +6,8 @@ import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from pipeline.errors import BkindError
+
 MAX_AGENTS = 20
 MIN_SIZE = 64
 MAX_SIZE = 4096
@@ -14,7 +16,7 @@ BODIES = ("mouse", "fly")
 FRAME_FORMATS = ("mp4", "png")
 
 
-class SynthConfigError(ValueError):
+class SynthConfigError(BkindError):
     """A :class:`SynthConfig` field has a bad value; the message names the field."""
 
 

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from pipeline.errors import BkindError
 from pipeline.store import TableSpec, atomic_path, write_table
 
 log = logging.getLogger(__name__)
@@ -69,7 +70,7 @@ BACKGROUND = "other"
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 
-class FormatError(ValueError):
+class FormatError(BkindError):
     """A source file is missing, truncated or not in the layout its format promises."""
 
 

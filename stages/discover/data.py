@@ -30,6 +30,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 
+from pipeline.errors import BkindError
 from pipeline.masks import iter_masks
 from pipeline.progress import progress
 from pipeline.video import Clip, iter_frames, probe
@@ -38,7 +39,7 @@ from stages.discover.geometry import Pose, agent_crop, letterbox_image, mask_pos
 log = logging.getLogger(__name__)
 
 
-class DataError(ValueError):
+class DataError(BkindError):
     """The training videos or masks cannot make training pairs."""
 
 

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pipeline.errors import BkindError
 from stages.discover.geometry import (
     Affine,
     Pose,
@@ -34,7 +35,7 @@ from stages.discover.model import BKinD, Keypoints
 from stages.discover.train import MODEL_FORMAT, load_checkpoint
 
 
-class ModelFileError(ValueError):
+class ModelFileError(BkindError):
     """A file is not a discovery model."""
 
 

@@ -28,12 +28,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pipeline.errors import BkindError
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 HEATMAP_STRIDE = 4
 
 
-class WeightsError(FileNotFoundError):
+class WeightsError(BkindError, FileNotFoundError):
     """Requested pretrained weights are not available locally."""
 
 

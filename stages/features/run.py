@@ -11,6 +11,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline.errors import BkindError
 from pipeline.stage import StageContext
 from pipeline.store import ArtifactError
 from pipeline.video import probe
@@ -21,7 +22,7 @@ log = logging.getLogger(__name__)
 GT_COLUMNS = ("video_id", "frame", "agent", "keypoint", "x", "y")
 
 
-class KeypointsGTError(ValueError):
+class KeypointsGTError(BkindError):
     """A ground-truth keypoints table cannot be used (the message names file and column)."""
 
 

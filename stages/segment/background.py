@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pipeline.errors import BkindError
 from pipeline.video import sample_frames
 
 log = logging.getLogger(__name__)
@@ -31,7 +32,7 @@ _KERNEL3_CROSS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
 _KERNEL3_RECT = np.ones((3, 3), np.uint8)
 
 
-class SegmentError(ValueError):
+class SegmentError(BkindError):
     """The video cannot be segmented as configured (e.g. no foreground at all)."""
 
 
