@@ -3,15 +3,25 @@
 The processes are started the way torchrun starts them (RANK, LOCAL_RANK, WORLD_SIZE,
 MASTER_ADDR=127.0.0.1 and a free MASTER_PORT in the environment), on the loopback interface.
 
-Agreement: a 2-process run and a 1-process run with the same global batch and seed see the
-same pairs, the same augmentations, the same (synchronised) BatchNorm statistics and the same
-means over present agents; what differs is floating-point summation order, which Adam's
-normalised first steps amplify. Measured (lr 2e-3): on the synthetic mice at 64 px, losses
-agree to 1e-6 relative over the first 3 steps and 3.2e-4 after 6 (the small equivariance term
-to 2.7e-5 absolute, 1% of itself), parameters to 1.7e-3
-(less than one Adam step); on the ellipses at 32 px, interrupted and resumed, losses to
-1.4e-5 and parameters to 1.6e-4 after 8 steps. Without synchronised BatchNorm the losses
-differ by 1e-2 from the first step.
+Agreement (:func:`assert_same_training`): a 2-process run and a 1-process run with the same
+global batch and seed see the same pairs, the same augmentations, the same (synchronised)
+BatchNorm statistics and the same means over present agents. What differs is the order in which
+float32 sums are taken (two ranks reduced by gloo against one process), and how far that drifts
+after a few Adam steps depends on the CPU's kernels: in the CLI run on the synthetic mice, the
+separation term of step 5 differed by 1.1e-3 relative on a 2-core AMD EPYC (AVX2), where the
+machine that first set these tolerances showed 3.2e-4. So the check is tight only where
+summation order is the whole difference, and loose elsewhere:
+
+* step 1 (the initial parameters, the first global batch): every loss term to 1e-5 relative
+  (measured 1.9e-7) and the all-reduced gradient to 1e-4 of its norm (measured 3.8e-6);
+* every later step: losses to 2e-2 relative (measured at most 6.9e-4 on the ellipses
+  and 1.1e-3 on the mice, AMD EPYC),
+  since Adam's normalised first steps amplify rounding noise.
+
+A wrong rank split (both ranks train on the first half of every global batch) fails each of
+the three on its own by orders of magnitude (:func:`test_a_wrong_rank_split_fails_the_agreement_check`).
+A resumed 2-process run is compared with an uninterrupted 2-process run, where the summation
+order is the same and the results agree exactly.
 """
 
 from __future__ import annotations
@@ -22,6 +32,7 @@ import socket
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -42,9 +53,9 @@ from stages.discover.train import (
 from tests.stages.discover.conftest import FRAME_MODE, tiny_config
 
 REPO = Path(__file__).resolve().parents[3]
-# lr is 2e-3 in both runs below; tolerances at about 5x the measured differences (module doc).
-CLI_LOSS_RTOL, CLI_PARAM_ATOL = 2e-3, 5e-3
-LOSS_RTOL, PARAM_ATOL = 1e-4, 1e-3
+# Tolerances of assert_same_training (module doc): float32 summation order at step 1, and
+# Adam-amplified rounding noise later (at most 1.1e-3 measured, on AMD EPYC).
+FIRST_STEP_RTOL, FIRST_GRAD_RTOL, LATER_RTOL = 1e-5, 1e-4, 2e-2
 
 
 def free_port() -> int:
@@ -104,6 +115,55 @@ def max_difference(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> fl
     return max(
         float((a[k].double() - b[k].double()).abs().max()) for k in a if a[k].is_floating_point()
     )
+
+
+LOSS_TERMS = ("loss", "reconstruction", "separation", "equivariance")
+
+
+def check_first_step(history: pd.DataFrame, ref: pd.DataFrame) -> None:
+    """Step 1's loss terms agree to float32 summation order (module doc)."""
+    for col in LOSS_TERMS:
+        np.testing.assert_allclose(
+            history[col].iloc[:1], ref[col].iloc[:1], rtol=FIRST_STEP_RTOL, atol=1e-8, err_msg=col
+        )
+
+
+def check_later_steps(history: pd.DataFrame, ref: pd.DataFrame) -> None:
+    """Every later step's loss terms agree to Adam-amplified rounding noise (module doc)."""
+    scale = float(ref["loss"].iloc[1:].abs().max())  # a term, against the loss it is part of
+    for col in LOSS_TERMS:
+        np.testing.assert_allclose(
+            history[col].iloc[1:],
+            ref[col].iloc[1:],
+            rtol=LATER_RTOL,
+            atol=LATER_RTOL * scale,
+            err_msg=col,
+        )
+
+
+def check_first_gradients(grads: dict[str, torch.Tensor], ref: dict[str, torch.Tensor]) -> None:
+    """The all-reduced gradient of step 1 agrees to float32 accumulation (module doc)."""
+    assert grads.keys() == ref.keys()
+    diff = torch.sqrt(sum(((grads[k] - ref[k]) ** 2).sum() for k in grads))
+    norm = torch.sqrt(sum((g**2).sum() for g in ref.values()))
+    assert float(diff) <= FIRST_GRAD_RTOL * float(norm), (
+        f"step-1 gradients differ by {float(diff / norm):.2e} of their norm"
+    )
+
+
+def assert_same_training(
+    history: pd.DataFrame,
+    ref: pd.DataFrame,
+    grads: dict[str, torch.Tensor] | None = None,
+    ref_grads: dict[str, torch.Tensor] | None = None,
+) -> None:
+    """Fail unless two runs are the same training: every check of the module doc."""
+    assert history["step"].tolist() == ref["step"].tolist()
+    check_first_step(history, ref)
+    check_later_steps(history, ref)
+    if grads is not None:
+        assert ref_grads is not None
+        check_first_gradients(grads, ref_grads)
 
 
 # ------------------------------------------------------------------------- no processes needed
@@ -229,26 +289,88 @@ def test_two_processes_write_one_model_and_match_one_process(segmented):
 
     history = pd.read_parquet(out / "history.parquet")
     assert len(history) == len(ref_history) == 6
-    np.testing.assert_allclose(history["loss"], ref_history["loss"], rtol=CLI_LOSS_RTOL)
-    scale = float(ref_history["loss"].abs().max())  # each term, against the loss it is part of
-    for col in ("reconstruction", "separation", "equivariance"):
-        np.testing.assert_allclose(history[col], ref_history[col], atol=CLI_LOSS_RTOL * scale)
+    assert_same_training(history, ref_history)
     assert history["separation"].iloc[-1] > 0 and history["equivariance"].iloc[-1] > 0
     model, _ = load_model(out / "model.pt")
-    assert max_difference(model.state_dict(), ref_model.state_dict()) < CLI_PARAM_ATOL
+    # Each of the 6 Adam steps moves a parameter by about lr (2e-3) at most; the two runs end
+    # far closer than that (1.7e-3 measured after 6 steps, against 1.2e-2 for the whole run).
+    assert max_difference(model.state_dict(), ref_model.state_dict()) < 6 * DISCOVER["lr"]
     fresh = {(s.stage, s.video): s.state for s in Runner(project).status_table()}
     assert fresh[("discover", None)] == "fresh"
 
 
-# -------------------------------------------------------- 2 processes: interrupted, then resumed
+# ------------------------------------------- 2 processes on ellipses: agreement, a wrong split, resume
+
+
+def _ellipse_config() -> DiscoverConfig:
+    return tiny_config(epochs=2, steps_per_epoch=4, checkpoint_every=2, curriculum_epoch=1)
+
+
+def train_capturing_gradients(
+    data, cfg: DiscoverConfig, out_dir: Path, on_step=None
+) -> tuple[Any, dict[str, torch.Tensor]]:
+    """:func:`train`, also returning the (all-reduced) gradients of its first step."""
+    import stages.discover.train as trainer
+
+    built, grads = [], {}
+    build = trainer.build_model
+
+    def keep(*args, **kwargs):
+        built.append(build(*args, **kwargs))
+        return built[-1]
+
+    def after(step, values):
+        if step == 1:  # the optimiser has stepped; the gradients are still those of step 1
+            grads.update({n: p.grad.detach().clone() for n, p in built[0].named_parameters()})
+        if on_step is not None:
+            on_step(step, values)
+
+    trainer.build_model = keep
+    try:
+        res = trainer.train(data, cfg, out_dir, on_step=after, plots=False)
+    finally:
+        trainer.build_model = build
+    return res, grads
+
+
+def _ellipse_data(video: Path, masks: Path, cfg: DiscoverConfig):
+    data = build_training_data([VideoSource("ell", video, masks)], cfg, n_agents=2)
+    data.fingerprint = "ellipses"
+    return data
+
+
+def agreement_worker(video: str, masks: str, out_dir: str, result: str, split: str) -> None:
+    """One rank of an uninterrupted run; ``split="same-half"`` gives every rank rank 0's share."""
+    import stages.discover.train as trainer
+
+    torch.set_num_threads(1)
+    if split == "same-half":
+
+        class SameHalf(trainer.RankSampler):
+            def __init__(self, order, epoch, start_step, batch, rank, world):
+                super().__init__(order, epoch, start_step, batch, 0, world)
+
+        trainer.RankSampler = SameHalf
+    cfg = _ellipse_config()
+    res, grads = train_capturing_gradients(
+        _ellipse_data(Path(video), Path(masks), cfg), cfg, Path(out_dir)
+    )
+    if int(os.environ["RANK"]) == 0:
+        torch.save(
+            {
+                "history": res.history.to_dict("list"),
+                "model": res.model.state_dict(),
+                "grads": grads,
+            },
+            result,
+        )
 
 
 def resume_worker(video: str, masks: str, out_dir: str, result: str) -> None:
     """One rank: train until step 4 stops it, then resume to the end; rank 0 saves the result."""
     torch.set_num_threads(1)
-    cfg = _resume_config()
-    data = build_training_data([VideoSource("ell", Path(video), Path(masks))], cfg, n_agents=2)
-    data.fingerprint = "ellipses"
+    cfg = _ellipse_config()
+    data = _ellipse_data(Path(video), Path(masks), cfg)
 
     class Stop(Exception):
         pass
@@ -276,27 +398,61 @@ def resume_worker(video: str, masks: str, out_dir: str, result: str) -> None:
         )
 
 
-def _resume_config() -> DiscoverConfig:
-    return tiny_config(epochs=2, steps_per_epoch=4, checkpoint_every=2, curriculum_epoch=1)
-
-
-def test_interrupted_two_process_run_resumes_to_the_single_process_result(ellipse_video, tmp_path):
-    video, masks = ellipse_video
-    result = tmp_path / "result.pt"
+def run_ranks(worker: str, video: Path, masks: Path, out: Path, *extra: str) -> dict[str, Any]:
+    """Run ``worker`` of this module as 2 ranks; return what rank 0 saved."""
+    result = out.with_suffix(".pt")
     code = (
-        "import sys; from tests.stages.discover.test_ddp import resume_worker; "
-        "resume_worker(*sys.argv[1:])"
+        f"import sys; from tests.stages.discover.test_ddp import {worker}; {worker}(*sys.argv[1:])"
     )
-    launch(["-c", code, str(video), str(masks), str(tmp_path / "out"), str(result)])
-    got = torch.load(result, weights_only=True)
+    launch(["-c", code, str(video), str(masks), str(out), str(result), *extra])
+    return torch.load(result, weights_only=True)
+
+
+@pytest.fixture(scope="module")
+def ellipse_runs(ellipse_video, tmp_path_factory):
+    """The 1-process reference and the uninterrupted 2-process run on the ellipses."""
+    video, masks = ellipse_video
+    root = tmp_path_factory.mktemp("ddp_ellipses")
+    cfg = _ellipse_config()
+    torch.set_num_threads(1)
+    ref, ref_grads = train_capturing_gradients(
+        _ellipse_data(video, masks, cfg), cfg, root / "single"
+    )
+    two = run_ranks("agreement_worker", video, masks, root / "two", "right")
+    return ref.history, ref_grads, two
+
+
+def test_two_processes_agree_with_one_on_the_ellipses(ellipse_runs):
+    ref_history, ref_grads, two = ellipse_runs
+    assert_same_training(pd.DataFrame(two["history"]), ref_history, two["grads"], ref_grads)
+
+
+def test_a_wrong_rank_split_fails_the_agreement_check(ellipse_runs, ellipse_video, tmp_path):
+    """Both ranks train on the first half of every global batch: the check must notice."""
+    ref_history, ref_grads, _ = ellipse_runs
+    wrong = run_ranks("agreement_worker", *ellipse_video, tmp_path / "wrong", "same-half")
+    history = pd.DataFrame(wrong["history"])
+    # Each part of the check fails on its own (measured: step-1 loss 6.4e-2 relative, later
+    # losses up to 0.29, gradients 1.3 of their norm).
+    with pytest.raises(AssertionError):
+        check_first_step(history, ref_history)
+    with pytest.raises(AssertionError):
+        check_later_steps(history, ref_history)
+    with pytest.raises(AssertionError, match="step-1 gradients differ"):
+        check_first_gradients(wrong["grads"], ref_grads)
+
+
+def test_interrupted_two_process_run_resumes_to_the_uninterrupted_one(
+    ellipse_runs, ellipse_video, tmp_path
+):
+    _, _, two = ellipse_runs
+    got = run_ranks("resume_worker", *ellipse_video, tmp_path / "out")
     assert got["steps_after_resume"] == [5, 6, 7, 8]
     assert not (tmp_path / "out" / "loss.png").exists()  # plots=False on every rank
-
-    cfg = _resume_config()
-    data = build_training_data([VideoSource("ell", video, masks)], cfg, n_agents=2)
-    data.fingerprint = "ellipses"
-    ref = train(data, cfg, tmp_path / "single", plots=False)
-    hist = pd.DataFrame(got["history"])
+    hist, uninterrupted = pd.DataFrame(got["history"]), pd.DataFrame(two["history"])
     assert hist["step"].tolist() == list(range(1, 9))
-    np.testing.assert_allclose(hist["loss"], ref.history["loss"], rtol=LOSS_RTOL, atol=1e-7)
-    assert max_difference(got["model"], ref.model.state_dict()) < PARAM_ATOL
+    # The same ranks sum in the same order, so resuming changes nothing, to the last bit.
+    pd.testing.assert_frame_equal(
+        hist.drop(columns="seconds"), uninterrupted.drop(columns="seconds"), check_exact=True
+    )
+    assert max_difference(got["model"], two["model"]) == 0.0
