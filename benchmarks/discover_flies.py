@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 import yaml
+from shared_data import flies  # benchmarks/ is on sys.path when run as a script
 
 from pipeline.config import load_project
 from pipeline.masks import iter_masks
@@ -32,7 +33,7 @@ from stages.discover.plots import overlay_grid
 from stages.discover.train import model_file, train
 from stages.segment import STAGE as SEGMENT
 
-VIDEO = Path("/work/shared/data/flies/centered_pair_low_quality.mp4")
+VIDEO = flies() / "centered_pair_low_quality.mp4"
 
 
 def segment(video: Path, workdir: Path) -> Path:

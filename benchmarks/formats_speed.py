@@ -1,6 +1,6 @@
 """Speed of the format adapters: imports, exports and the overlay video. Prints a table.
 
-    python benchmarks/formats_speed.py [--data /work/shared/data/flies] [--frames 20000]
+    python benchmarks/formats_speed.py [--data ../shared/data/flies] [--frames 20000]
 
 * ``bkind import sleap`` on the two SLEAP fly files (analysis HDF5 via h5py; .slp via sleap-io);
 * ``bkind import calms21`` on a CalMS21-shaped task-1 JSON of ``--frames`` frames (synthetic
@@ -20,6 +20,7 @@ import tracemalloc
 from pathlib import Path
 
 import numpy as np
+from shared_data import flies  # benchmarks/ is on sys.path when run as a script
 
 
 def timed(fn, *args, **kwargs):
@@ -30,7 +31,7 @@ def timed(fn, *args, **kwargs):
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--data", type=Path, default=Path("/work/shared/data/flies"))
+    parser.add_argument("--data", type=Path, default=flies())
     parser.add_argument(
         "--frames", type=int, default=20000, help="frames of the CalMS21-shaped JSON"
     )

@@ -1,6 +1,6 @@
 """Issue 10 benchmark: do discovered keypoints carry pose on real fly videos, beyond the masks?
 
-For each shared fly video (``/work/shared/data/flies``, SLEAP keypoints as ground truth) a
+For each shared fly video (``../shared/data/flies`` or ``$BKIND_SHARED_DATA/flies``, SLEAP keypoints as ground truth) a
 project gets two videos: the first 80% of the frames as a frame folder (``split: train``) and
 the whole video (``split: test``), scored on its last 20% only. Every stage runs through
 :class:`pipeline.runner.Runner` as in a user's project: the whole video is segmented once
@@ -50,6 +50,7 @@ import pyarrow.parquet as pq
 import torch
 import yaml
 from scipy.optimize import linear_sum_assignment
+from shared_data import flies  # benchmarks/ is on sys.path when run as a script
 
 from evaluation.regression import (
     keypoint_regression,
@@ -65,7 +66,7 @@ from stages.segment import STAGE as SEGMENT
 
 log = logging.getLogger("real_flies")
 
-DATA = Path("/work/shared/data/flies")
+DATA = flies()
 VIDEOS = {
     "centered_pair": ("centered_pair_low_quality.mp4", "centered_pair_predictions.slp", 15.0),
     "fly_pair_3000": ("fly_pair_3000.mp4", "fly_pair_3000.analysis.h5", 25.0),

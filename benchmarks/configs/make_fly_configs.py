@@ -1,6 +1,6 @@
 """Write the benchmark projects of the two SLEAP fly videos (B-KinD-multi and B-KinD baseline).
 
-    python benchmarks/configs/make_fly_configs.py [--data /work/shared/data/flies]
+    python benchmarks/configs/make_fly_configs.py [--data DIR]
 
 For each video (``fly_pair_3000``: 3000 frames, 1024x1024, 2 flies, SLEAP analysis HDF5;
 ``centered_pair``: 1100 frames, 384x384, 2 flies, SLEAP ``.slp``) this runs exactly what a user
@@ -21,13 +21,20 @@ runs both and prints their ``pct_mse/keypoints`` next to the mask-centroid basel
 from __future__ import annotations
 
 import argparse
+import csv
+import io
 import logging
+import os
+import sys
 from pathlib import Path
 
 import yaml
 
 from pipeline.formats.sleap import import_sleap
 from pipeline.store import atomic_path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from shared_data import flies  # noqa: E402  (benchmarks/ is on sys.path above)
 
 log = logging.getLogger("make_fly_configs")
 
@@ -58,6 +65,11 @@ def make(name: str, data: Path) -> Path:
     text = (out / "project.yaml").read_text()
     header = "".join(line + "\n" for line in text.splitlines() if line.startswith("#"))
     doc = yaml.safe_load(text)
+    # Paths relative to the project folder, so that a clone anywhere (with the data beside it,
+    # or configs re-made with --data) runs them; the import wrote absolute ones.
+    for video in doc["videos"]:
+        video["path"] = os.path.relpath(video["path"], out)
+    _relative_sources(out / "sources.csv")
     for variant, masking, path in (
         ("bkind-multi", "per_agent", out / "project.yaml"),
         ("bkind", "none", out / "bkind.yaml"),
@@ -73,9 +85,27 @@ def make(name: str, data: Path) -> Path:
     return out
 
 
+def _relative_sources(path: Path) -> None:
+    """Rewrite the ``source`` column of ``sources.csv`` relative to its folder."""
+    rows = list(csv.DictReader(path.read_text().splitlines()))
+    for row in rows:
+        row["source"] = os.path.relpath(row["source"], path.parent)
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    with atomic_path(path) as tmp:
+        tmp.write_text(buf.getvalue())
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--data", type=Path, default=Path("/work/shared/data/flies"))
+    parser.add_argument(
+        "--data",
+        type=Path,
+        default=flies(),
+        help="default: $BKIND_SHARED_DATA/flies or ../shared/data/flies",
+    )
     parser.add_argument("--only", choices=list(DATASETS), help="only this video")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")

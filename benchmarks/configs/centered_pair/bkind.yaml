@@ -8,14 +8,14 @@ agents: 2
 device: auto
 videos:
 - id: centered_pair_train
-  path: /work/shared/data/flies/centered_pair_low_quality.mp4
+  path: ../../../../shared/data/flies/centered_pair_low_quality.mp4
   split: train
   frames:
   - 0
   - 880
   keypoints_gt: gt/centered_pair_train.keypoints.parquet
 - id: centered_pair_test
-  path: /work/shared/data/flies/centered_pair_low_quality.mp4
+  path: ../../../../shared/data/flies/centered_pair_low_quality.mp4
   split: test
   frames:
   - 880

@@ -8,14 +8,14 @@ agents: 2
 device: auto
 videos:
 - id: fly_pair_3000_train
-  path: /work/shared/data/flies/fly_pair_3000.mp4
+  path: ../../../../shared/data/flies/fly_pair_3000.mp4
   split: train
   frames:
   - 0
   - 2400
   keypoints_gt: gt/fly_pair_3000_train.keypoints.parquet
 - id: fly_pair_3000_test
-  path: /work/shared/data/flies/fly_pair_3000.mp4
+  path: ../../../../shared/data/flies/fly_pair_3000.mp4
   split: test
   frames:
   - 2400
