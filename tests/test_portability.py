@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-# An absolute path into a home or work folder of some machine (the build machine's were
-# /work/<checkout>/... and /work/shared/data/...); /tmp examples in commands are fine.
+# An absolute path into a home or work folder of some machine (the build machine's checkout
+# and shared data lived under a top-level "work" folder); /tmp examples in commands are fine.
 MACHINE_PATH = re.compile(r"(?<![\w.~])/(?:work|root|home|Users)/[\w.-]+")
 
 
@@ -25,8 +25,9 @@ def tracked_files() -> list[Path]:
 
 
 def test_the_pattern_finds_a_machine_path():
-    assert MACHINE_PATH.search("data: /work/shared/data/flies/fly.mp4")
-    assert MACHINE_PATH.search("see /home/alice/videos")
+    # Built from parts, so that this file does not itself hold such a path.
+    assert MACHINE_PATH.search("data: /" + "work/shared/data/flies/fly.mp4")
+    assert MACHINE_PATH.search("see /" + "home/alice/videos")
     assert not MACHINE_PATH.search("--workdir /tmp/demo-full and ../shared/data/flies")
 
 
