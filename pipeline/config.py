@@ -212,6 +212,58 @@ def config_from_dict(cls: type, data: Any, where: str) -> Any:
     return obj
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a key written twice in one mapping.
+
+    Plain YAML loaders keep the last value of a repeated key, so a setting written twice
+    would silently take the second value.
+    """
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            line = key_node.start_mark.line + 1
+            try:
+                first = seen.get(key)
+            except TypeError:
+                continue  # an unhashable key: the constructor below reports it
+            if first is not None:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} appears twice (lines {first} and {line})"
+                )
+            seen[key] = line
+        return super().construct_mapping(node, deep=deep)
+
+
+def read_yaml(path: Path) -> Any:
+    """The YAML document in ``path``, with duplicate keys refused.
+
+    Raises
+    ------
+    ProjectError
+        Naming ``path`` when it is not text, not valid YAML, or repeats a key (with its lines).
+    """
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ProjectError(
+            f"{path}: not a text (YAML) file: byte {exc.start} cannot be read as UTF-8"
+        ) from None
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader subclass)
+    except yaml.YAMLError as exc:
+        raise ProjectError(f"{path}: not valid YAML: {exc}") from exc
+
+
+def _regular_file(p: Path, what: str, where: str) -> None:
+    """Refuse a path that is not an existing regular file (a device such as /dev/zero)."""
+    if not p.exists():
+        raise ProjectError(f"{where}: {what} {p} does not exist")
+    if not p.is_file():
+        raise ProjectError(f"{where}: {what} {p} is not a regular file")
+
+
 def _resolve(base: Path, value: Any, where: str) -> Path:
     if not isinstance(value, str) or not value:
         raise ProjectError(f"{where}: expected a path string, got {value!r}")
@@ -243,6 +295,9 @@ def _load_video(base: Path, raw: Any, i: int, where: str) -> VideoSpec:
     path = _resolve(base, raw["path"], f"{w}.path")
     if not path.exists():
         raise ProjectError(f"{w}.path: video file or frame folder {path} does not exist")
+    if not (path.is_file() or path.is_dir()):
+        # A device or pipe (e.g. /dev/zero) would make the video reader wait forever.
+        raise ProjectError(f"{w}.path: {path} is neither a video file nor a frame folder")
     fps = raw.get("fps")
     if fps is not None:
         fps = _check_value(fps, float, f"{w}.fps")
@@ -252,8 +307,7 @@ def _load_video(base: Path, raw: Any, i: int, where: str) -> VideoSpec:
     for key in ("labels", "keypoints_gt", "masks_gt"):
         if raw.get(key) is not None:
             p = _resolve(base, raw[key], f"{w}.{key}")
-            if not p.exists():
-                raise ProjectError(f"{w}.{key}: file {p} does not exist")
+            _regular_file(p, "file", f"{w}.{key}")
             optional[key] = p
     if raw.get("frames") is not None:
         optional["frames"] = _frame_range(raw["frames"], f"{w}.frames")
@@ -297,12 +351,11 @@ def load_project(path: str | Path, stages: typing.Sequence[Any] | None = None) -
         a duplicate or unsafe video id, a split other than train/test or a bad agent count.
     """
     path = Path(path).expanduser().resolve()
-    if not path.is_file():
+    if not path.exists():
         raise ProjectError(f"{path}: project file does not exist")
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ProjectError(f"{path}: not valid YAML: {exc}") from exc
+    if not path.is_file():
+        raise ProjectError(f"{path}: project file is not a regular file")
+    raw = read_yaml(path)
     if not isinstance(raw, dict):
         raise ProjectError(f"{path}: expected a mapping at the top level, got {type(raw).__name__}")
     where = str(path)
@@ -313,6 +366,8 @@ def load_project(path: str | Path, stages: typing.Sequence[Any] | None = None) -
     if "workdir" not in raw:
         raise ProjectError(f"{where}: missing required key 'workdir'")
     workdir = _resolve(base, raw["workdir"], f"{where}: workdir")
+    if workdir.exists() and not workdir.is_dir():
+        raise ProjectError(f"{where}: workdir: {workdir} exists and is not a folder")
     agents = raw.get("agents", 2)
     if not isinstance(agents, int) or isinstance(agents, bool) or agents < 1:
         raise ProjectError(f"{where}: agents: must be a positive integer, got {agents!r}")
@@ -330,10 +385,20 @@ def load_project(path: str | Path, stages: typing.Sequence[Any] | None = None) -
                 f"{where}: videos[{i}].id: duplicate video id {v.id!r} (also videos[{seen[v.id]}])"
             )
         seen[v.id] = i
+    folded: dict[str, int] = {}
+    for i, v in enumerate(videos):
+        j = folded.setdefault(v.id.casefold(), i)
+        if j != i:
+            # Their files would be one file on case-insensitive disks (macOS, Windows).
+            raise ProjectError(
+                f"{where}: videos[{i}].id: video id {v.id!r} differs from {videos[j].id!r} "
+                f"(videos[{j}]) only in case; their files would collide on macOS and Windows"
+            )
     if stages is None:
         from stages import STAGES
 
         stages = STAGES
+    _check_file_names(videos, stages, where)
     by_name = {s.name: s for s in stages}
     sections = raw.get("stages") or {}
     if not isinstance(sections, dict):
@@ -350,6 +415,36 @@ def load_project(path: str | Path, stages: typing.Sequence[Any] | None = None) -
         stages={k: dict(v or {}) for k, v in sections.items()},
         device=device,
     )
+
+
+def _check_file_names(videos: list[VideoSpec], stages: typing.Sequence[Any], where: str) -> None:
+    """Refuse a video id whose files would be (or overwrite) another file of a stage folder.
+
+    Per-video artifacts (``<id>.parquet``, ``<id>.manifest.json``, ...) share each stage's
+    folder with the stage's own files (``history.parquet``, ``manifest.json``, ...): a video
+    called ``history`` would have its classify predictions overwritten by the stage's
+    history. Names are compared ignoring case, as case-insensitive disks do.
+    """
+    for stage in stages:
+        # file name (case folded) -> (video id or None for the stage itself, its description)
+        owners: dict[str, tuple[str | None, str]] = {
+            "manifest.json": (None, "the stage's own manifest.json")
+        }
+        for a in stage.artifacts:
+            if not a.per_video:
+                name = a.file_name(None)
+                owners[name.casefold()] = (None, f"the stage's own {name}")
+        for i, v in enumerate(videos):
+            names = [a.file_name(v.id) for a in stage.artifacts if a.per_video]
+            if stage.per_video:
+                names.append(f"{v.id}.manifest.json")
+            for name in names:
+                owner, what = owners.setdefault(name.casefold(), (v.id, f"video {v.id!r}'s {name}"))
+                if owner != v.id:
+                    raise ProjectError(
+                        f"{where}: videos[{i}].id: video id {v.id!r} is not usable: its file "
+                        f"{stage.name}/{name} would be {what}; choose another id"
+                    )
 
 
 def stage_config(project: Project, stage: Any) -> Any:

@@ -1,6 +1,8 @@
 """Frame-exact, streaming video reading: video files through OpenCV, or folders of frames.
 
-Row ``frame = i`` of every table is the i-th decoded frame of the video, counting from 0.
+Row ``frame = i`` of every table is the i-th decoded frame of the video, counting from 0; in a
+folder of frames, the file whose name carries the i-th number from the lowest one
+(``frame_2.png`` before ``frame_10.png``; a gap in the numbers is an error, never a shift).
 Frames are decoded in order (never by seeking), because seeking in compressed streams is not
 frame-exact; only :func:`sample_frames`, which feeds statistics such as a background median,
 seeks, and it says so.
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import re
 import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -87,11 +90,55 @@ def source_range(src: VideoSource) -> tuple[Path, int, int | None]:
     return Path(src), 0, None
 
 
+_LAST_NUMBER = re.compile(r"(\d+)(?!.*\d)")
+
+
 def _frame_files(path: Path) -> list[Path]:
+    """The image files of a frame folder in frame order: by the number in their names.
+
+    Frame ``i`` is the file numbered ``first + i`` (``first``: the lowest number, so names may
+    count from 0 or from 1). Text order would put ``frame_10.png`` before ``frame_2.png``, and
+    a missing file would shift every later frame, so both are refused rather than guessed:
+
+    Raises
+    ------
+    VideoError
+        No image file; a name without a number; names of different patterns (other text
+        around the number, or another image type); two files with one number; or a gap,
+        naming the first missing frame.
+    """
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in FRAME_SUFFIXES)
     if not files:
         raise VideoError(f"{path}: folder contains no image frames ({', '.join(FRAME_SUFFIXES)})")
-    return files
+    numbered: list[tuple[int, Path]] = []
+    patterns: dict[tuple[str, str, str], Path] = {}
+    for f in files:
+        m = _LAST_NUMBER.search(f.stem)
+        if m is None:
+            raise VideoError(
+                f"{path}: frame file {f.name!r} has no frame number in its name (frames are "
+                "ordered by the number in their file names)"
+            )
+        numbered.append((int(m.group(1)), f))
+        patterns.setdefault((f.stem[: m.start()], f.stem[m.end() :], f.suffix.lower()), f)
+    if len(patterns) > 1:
+        a, b = list(patterns.values())[:2]  # the first file (by name) of two patterns
+        raise VideoError(
+            f"{path}: frame files follow {len(patterns)} name patterns (e.g. {a.name!r} and "
+            f"{b.name!r}); a frame folder must hold one sequence of numbered images"
+        )
+    numbered.sort(key=lambda t: (t[0], t[1].name))
+    first = numbered[0][0]
+    for i, ((n, f), (n_next, f_next)) in enumerate(pairwise(numbered)):
+        if n_next == n:
+            raise VideoError(f"{path}: frame files {f.name!r} and {f_next.name!r} share number {n}")
+        if n_next != n + 1:
+            raise VideoError(
+                f"{path}: frame {i + 1} is missing: no file numbered {n + 1} between "
+                f"{f.name!r} and {f_next.name!r} (a gap would shift every later frame)"
+            )
+    log.debug("%s: %d frames, numbered %d..%d", path, len(numbered), first, numbered[-1][0])
+    return [f for _, f in numbered]
 
 
 def _read_image(path: Path, gray: bool) -> np.ndarray:
@@ -185,8 +232,9 @@ def iter_frames(
     Parameters
     ----------
     path
-        Video file, folder of frames (sorted by file name), or :class:`Clip` (``start``,
-        ``stop`` and the yielded indices then count from the clip's first frame).
+        Video file, folder of frames (in the order of the numbers in their file names), or
+        :class:`Clip` (``start``, ``stop`` and the yielded indices then count from the clip's
+        first frame).
     start, stop
         Frame range; frames before ``start`` are decoded and dropped (frame-exact).
     gray
