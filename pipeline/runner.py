@@ -14,6 +14,7 @@ import importlib.util
 import json
 import logging
 import os
+import re
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -38,6 +39,10 @@ from pipeline.store import (
 )
 
 log = logging.getLogger(__name__)
+
+
+# A hidden temporary of a file NAME: ".NAME." + mkstemp's 8 random characters + a suffix.
+_TEMPORARY = re.compile(r"^\.(.+)\.[A-Za-z0-9_]{8}\.(?:tmp|provisional)$")
 
 
 class RunError(BkindError, RuntimeError):
@@ -116,7 +121,13 @@ def schema_hash(stage: Stage) -> str:
 class Runner:
     """Staleness checks and execution for one project and one list of stages."""
 
-    def __init__(self, project: Project, stages: Sequence[Stage] | None = None):
+    def __init__(
+        self, project: Project, stages: Sequence[Stage] | None = None, check_inputs: bool = True
+    ):
+        """``check_inputs``: check the videos' side inputs before each :meth:`run` (see there);
+        ``False`` only where the videos are stand-ins that cannot be probed (tests' toy
+        projects) or the inputs were checked already."""
+        self.check_inputs = check_inputs
         if stages is None:
             from stages import STAGES
 
@@ -329,6 +340,7 @@ class Runner:
             stage.function()(ctx)
             return {}
         with self._lock(stage, video):
+            self._remove_temporaries(stage, covered, video)
             started = datetime.now(UTC).isoformat()
             marker = self._marker(stage, video)
             atomic_write_json(
@@ -368,6 +380,32 @@ class Runner:
         self.invalidate()
         log.info("finished %s%s in %.1f s", stage.name, f" [{video}]" if video else "", seconds)
         return manifest
+
+    def _remove_temporaries(
+        self, stage: Stage, covered: list[VideoSpec], video: str | None
+    ) -> None:
+        """Delete the temporary files that an interrupted run of this unit left behind.
+
+        Files are written to hidden temporaries next to their final name and moved into place
+        (:func:`pipeline.store.atomic_path`: ``.NAME.XXXXXXXX.tmp``; the segment stage spools
+        label maps to ``.VIDEO.masks.XXXXXXXX.provisional``); a run killed half-way leaves
+        them. The unit's lock is held, so no running process owns them: a global stage owns
+        its whole folder; for a per-video unit only that video's file names are matched.
+        """
+        folder = self.project.workdir / stage.name
+        if not folder.is_dir():
+            return
+        names = {self.manifest_path(stage, video).name}
+        for a in stage.artifacts:
+            for vid in [v.id for v in covered] if a.per_video else [None]:
+                name = a.file_name(vid)
+                names.update({name, name.removesuffix(".parquet")})
+        candidates = folder.iterdir() if stage.per_video else folder.rglob(".*")
+        for f in candidates:
+            m = _TEMPORARY.match(f.name)
+            if m and (not stage.per_video or m.group(1) in names) and f.is_file():
+                log.info("removing %s, left by an interrupted run", f)
+                f.unlink(missing_ok=True)
 
     def _check_outputs(self, stage: Stage, ctx: StageContext, covered: list[VideoSpec]) -> None:
         for a in stage.artifacts:
@@ -438,7 +476,16 @@ class Runner:
         return self.prune(self.order[lo:hi])
 
     def run(self, stage: str | None = None, **kwargs: Any) -> list[dict[str, Any]]:
-        """Run what is stale (see :meth:`plan` for the options); returns the new manifests."""
+        """Run what is stale (see :meth:`plan` for the options); returns the new manifests.
+
+        Every labels, keypoints_gt and masks_gt file of the videos the run covers is checked
+        first (:func:`pipeline.inputs.check_inputs`), so a bad side input fails before any
+        stage runs rather than when the stage that reads it starts.
+        """
+        from pipeline.inputs import check_inputs
+
+        if self.check_inputs:
+            check_inputs(self.project, self._restricted_videos(**kwargs))
         if stage is not None:
             st = self.stages[stage] if stage in self.stages else None
             if st is not None:

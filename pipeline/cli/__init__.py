@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("pipeline.cli.synth", "write a synthetic multi-animal dataset with ground truth"),
     "run": ("pipeline.cli.run", "run the stale stages of a project"),
     "status": ("pipeline.cli.status", "show which stage x video artifacts are fresh"),
+    "check": ("pipeline.cli.check", "check a project's files and inputs without running"),
     "export": ("pipeline.cli.export", "export discovered keypoints (DeepLabCut, SLEAP, video)"),
     "import": ("pipeline.cli.import_", "import CalMS21, Fly vs. Fly, SLEAP or DeepLabCut data"),
     "submit": ("pipeline.cli.submit", "write (and submit) a SLURM array job for a stage"),

@@ -25,6 +25,7 @@ behaviours when the source annotates several at once (Fly vs. Fly).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import logging
 import re
@@ -387,6 +388,7 @@ def write_project(
         doc["agents"] = max(int(old.get("agents", agents)), int(agents))
         doc.setdefault("videos", [])
         doc.setdefault("workdir", "runs")
+    videos = [_checked(v) for v in videos]
     new_ids = {v.id for v in videos}
     entries = [v for v in (doc.get("videos") or []) if v.get("id") not in new_ids]
     sources = _read_sources(out / "sources.csv", keep=lambda vid: vid not in new_ids)
@@ -426,11 +428,60 @@ def write_project(
     return yaml_path
 
 
+def _checked(v: ImportedVideo) -> ImportedVideo:
+    """``v`` with its tables checked against its video (:mod:`pipeline.inputs`).
+
+    Frame numbers well past the video's end, or points well outside its frames, are an error
+    naming the source, the video and the numbers (a file of another video, or of the whole
+    recording when the video is a part of it); a small overhang is a warning. Keypoint rows
+    past the video's end are dropped, so the ground truth covers the video only.
+    """
+    from pipeline.inputs import InputError, check_tables
+    from pipeline.video import Clip, probe
+
+    source = v.path if v.frames is None else Clip(v.path, v.frames[0], v.frames[1])
+    where = Path(f"{v.source} (video {v.path}{'' if v.frames is None else f' {v.frames}'})")
+    try:
+        warnings = check_tables(
+            source,
+            v.id,
+            v.fps,
+            labels=None if v.labels is None else (where, v.labels),
+            keypoints=None if v.keypoints is None else (where, v.keypoints),
+        )
+    except InputError as exc:
+        raise FormatError(str(exc)) from None
+    for w in warnings:
+        log.warning("%s", w)
+    n = probe(source, v.fps).n_frames
+    if v.keypoints is not None and n > 0:
+        keep = np.asarray(v.keypoints.column("frame").to_numpy(zero_copy_only=False)) < n
+        if not keep.all():
+            log.info("%s: %d keypoint rows past frame %d dropped", v.id, int((~keep).sum()), n - 1)
+            v = dataclasses.replace(v, keypoints=v.keypoints.filter(pa.array(keep)))
+    return v
+
+
 def _read_sources(path: Path, keep) -> list[dict[str, str]]:
     if not path.is_file():
         return []
     with open(path, newline="") as fh:
         return [r for r in csv.DictReader(fh) if keep(r.get("video_id"))]
+
+
+def unique_names(names: Sequence[str], what: str, path: Path) -> list[str]:
+    """``names`` as a list, or a :class:`FormatError` naming the first name given twice.
+
+    Two body parts (or nodes) of one name cannot be told apart: one would be dropped or
+    both would become duplicate ground-truth rows.
+    """
+    names = [str(n) for n in names]
+    seen: set[str] = set()
+    for n in names:
+        if n in seen:
+            raise FormatError(f"{path}: {what} {n!r} appears twice; names must be unique")
+        seen.add(n)
+    return names
 
 
 def require_file(path: str | Path, what: str) -> Path:

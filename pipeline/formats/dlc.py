@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.formats import FormatError, Pose, import_pose, require_file
+from pipeline.formats import FormatError, Pose, import_pose, require_file, unique_names
 from pipeline.store import atomic_path
 
 log = logging.getLogger(__name__)
@@ -122,7 +122,11 @@ def read_dlc(path: str | Path) -> Pose:
         log.info("%s: the 'single' (per-video) body parts are not an animal; left out", path)
     if not individuals:
         raise FormatError(f"{path}: no individuals")
-    bodyparts = list(dict.fromkeys(df[individuals[0]].columns.get_level_values(0)))
+    first = df[individuals[0]].columns
+    # pandas renames a repeated csv column 'x' to 'x.1': count those as the same coordinate.
+    bodyparts = unique_names(
+        [bp for bp, coord in first if str(coord).split(".")[0] == "x"], "body part", path
+    )
     frames = _frame_numbers(df.index, path)
     xy = np.full((len(frames), len(individuals), len(bodyparts), 2), np.nan)
     scores = np.full(xy.shape[:3], np.nan)

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.formats import FormatError, Pose, import_pose, require_file
+from pipeline.formats import FormatError, Pose, import_pose, require_file, unique_names
 from pipeline.store import atomic_path
 
 log = logging.getLogger(__name__)
@@ -77,7 +77,7 @@ def read_analysis_h5(path: str | Path) -> Pose:
                     f"{path}: missing dataset {key!r}; not a SLEAP analysis file "
                     f"(datasets: {', '.join(f.keys())})"
                 )
-        nodes = _strings(f["node_names"])
+        nodes = unique_names(_strings(f["node_names"]), "node name", path)
         raw = np.asarray(f["tracks"][()], dtype=np.float64)
         dims = f["tracks"].attrs.get("dims")
         dims = tuple(json.loads(dims)) if dims is not None else _MATLAB_DIMS
@@ -140,7 +140,7 @@ def read_slp(path: str | Path) -> Pose:
             len(labels.videos),
             labels.videos[0].filename,
         )
-    nodes = list(labels.skeletons[-1].node_names)
+    nodes = unique_names(labels.skeletons[-1].node_names, "node name", path)
     if labels.tracks:
         arr = labels.numpy(video=0, untracked=False, return_confidence=True, user_instances=True)
         names = [t.name for t in labels.tracks]

@@ -131,8 +131,10 @@ def write_toy_project(
     return path
 
 
-def run_stages(path: Path, stages) -> Runner:
-    runner = Runner(load_project(path, stages=stages), stages=stages)
+def run_stages(path: Path, stages, check_inputs: bool = False) -> Runner:
+    # The toy projects' videos may be placeholder files, which the input check cannot probe
+    # (it is tested on real videos in tests/test_bad_inputs.py).
+    runner = Runner(load_project(path, stages=stages), stages=stages, check_inputs=check_inputs)
     runner.run()
     return runner
 

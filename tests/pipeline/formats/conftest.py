@@ -156,7 +156,9 @@ def write_slp(path: Path, node_names, skeleton_order, instances, video="video.mp
 
 @pytest.fixture
 def mp4(tmp_path):
-    return write_video(tmp_path / "videos" / "clip.mp4")
+    # As long (7 frames) and as large as the pose fixtures (coordinates up to 100 px): imports
+    # check keypoints against their video.
+    return write_video(tmp_path / "videos" / "clip.mp4", 7, size=(128, 112))
 
 
 def write_mat73(path: Path, variables: dict) -> Path:

@@ -40,8 +40,12 @@ def calms(tmp_path):
         "task1/train/mouse002 task1 (b)": _sequence(4, 1),
     }
     test = {"task1/test/mouse003_task1_annotator1": _sequence(3, 2)}
+    # Each video as long as its sequence and as large as CalMS21's (coordinates up to 570 px).
+    lengths = {name: len(seq["keypoints"]) for name, seq in {**train, **test}.items()}
     write_calms21_release(
-        root, {"train": train, "test": test}, lambda path, split, name: write_video(path, 3)
+        root,
+        {"train": train, "test": test},
+        lambda path, split, name: write_video(path, lengths[name], size=(1024, 576)),
     )
     return root, train, test
 

@@ -54,7 +54,7 @@ def _write_movie(folder, movie, n_frames, seed, v73=False, actions=True):
         _bouts(n_frames) if actions else None,
         v73=v73,
     )
-    write_video(folder / f"{movie}.avi", 3)
+    write_video(folder / f"{movie}.avi", n_frames, size=(512, 512))  # the tracks' extent
     return data
 
 
