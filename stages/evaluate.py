@@ -197,6 +197,63 @@ def _read_gt(v: VideoSpec):
     return df
 
 
+def _within_video(gt, tracks, v: VideoSpec, notes: list[str]):
+    """The ground-truth rows of frames the video has (one tracks row per frame and agent).
+
+    Rows past the video's last frame have no masks or keypoints to compare with: they are
+    dropped and said so, not counted as frames where an agent was not found.
+    """
+    n = int(tracks["frame"].max()) + 1 if len(tracks) else 0
+    beyond = gt["frame"] >= n
+    if beyond.any():
+        frames = gt.loc[beyond, "frame"]
+        notes.append(
+            f"{v.keypoints_gt}: {frames.nunique()} ground-truth frame(s) of video {v.id!r} "
+            f"({int(frames.min())}..{int(frames.max())}) lie beyond its last frame {n - 1}: "
+            "not scored"
+        )
+    return gt[~beyond]
+
+
+def _visible(gt):
+    ok = gt["x"].notna() & gt["y"].notna()
+    if "visible" in gt.columns:
+        ok &= gt["visible"].fillna(False).astype(bool)
+    return gt[ok]
+
+
+def _gt_problem(gt_videos: list[VideoSpec], gts: dict) -> str | None:
+    """Why the ground truth cannot score a regression (None if it can); warns of a mismatch.
+
+    Without a visible point on one side, or with no keypoint name that train and test share,
+    every score would be NaN "over 0 points".
+    """
+    names: dict[str, set[str]] = {}
+    for split in ("train", "test"):
+        vids = [v for v in gt_videos if v.split == split]
+        seen = [_visible(gts[v.id]) for v in vids]
+        if not any(len(t) for t in seen):
+            files = ", ".join(sorted({str(v.keypoints_gt) for v in vids}))
+            return f"the {split} ground truth ({files}) has no visible point (all NaN or hidden)"
+        names[split] = {str(k) for t in seen for k in t["keypoint"].unique()}
+    common = names["train"] & names["test"]
+    only_train = sorted(names["train"] - common)
+    only_test = sorted(names["test"] - common)
+    if not common:
+        return (
+            f"train and test ground truth share no keypoint name (train: {only_train}, "
+            f"test: {only_test})"
+        )
+    if only_train or only_test:
+        logger.warning(
+            "evaluate: keypoint names differ between train and test ground truth "
+            "(only train: %s; only test: %s); those points are not scored",
+            only_train,
+            only_test,
+        )
+    return None
+
+
 def _regression(ctx, notes: list[str]) -> list[tuple]:
     """Metric rows of the keypoint regression from each input set."""
     import numpy as np
@@ -221,6 +278,12 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
     gts = {v.id: _read_gt(v) for v in gt_videos}
     agents = list(range(1, ctx.project.agents + 1))
     tracks = {v.id: ctx.read_frame("segment", "tracks", v.id) for v in gt_videos}
+    for v in gt_videos:
+        gts[v.id] = _within_video(gts[v.id], tracks[v.id], v, notes)
+    problem = _gt_problem(gt_videos, gts)
+    if problem:
+        notes.append(f"keypoint regression skipped: {problem}")
+        return []
     names = sorted({str(a) for t in gts.values() for a in t["agent"]})
     renumber: dict[str, dict[int, int]] = {}
     if ctx.config.match_agents and len(names) <= len(agents):
@@ -305,6 +368,11 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
             name=name,
         )
         rows.extend(result.as_rows(name))
+        if result.n_points == 0:
+            notes.append(
+                f"keypoint regression from {name}: no test point could be scored (no test "
+                "frame has both its inputs and a visible ground-truth point)"
+            )
         if result.dropped_test:
             dropped.setdefault(result.dropped_test, []).append(name)
     for count, names in dropped.items():

@@ -36,6 +36,7 @@ from stages.segment.tracking import Tracker, relink
 log = logging.getLogger(__name__)
 
 BATCH = 256  # frames per Parquet row group of the masks file
+MIN_FRAMES = 3  # the fewest frames a background model can be learnt from
 
 
 def run(ctx: StageContext) -> None:
@@ -198,6 +199,13 @@ def segment_video(
     A dict of run facts for the manifest, plus ``"tracks"``: the tracks table.
     """
     t_start = time.perf_counter()
+    length = probe(path, fps).n_frames if stop is None else stop
+    if 0 < length < MIN_FRAMES:
+        # A median of one or two frames is those frames: every animal would be background.
+        raise SegmentError(
+            f"{path}: the video is too short for method 'background' ({length} frame(s); a "
+            f"background model needs at least {MIN_FRAMES} frames in which the animals move)"
+        )
     source, skip, keep = _with_context(path, config.heading_context if stop is None else 0)
     background_from = path
     if config.background_scope == "file":  # a frame range's whole file
@@ -238,6 +246,7 @@ def segment_video(
     spool = _ProvisionalMasks(work_dir, video_id, model.height, model.width, n_agents)
     shapes: list[list] = []  # per frame: per provisional slot (Shape, score, flags)
     cx, cy, feats, groups = [], [], [], []
+    detected: list[int] = []  # blobs per frame, to compare with the agent count
     # OpenCV's worker pool costs more than it saves on the small crops worked here, and the
     # decoder's own threads keep the other cores busy (+6% frames/s on the fly video).
     cv_threads = cv2.getNumThreads()
@@ -250,6 +259,7 @@ def segment_video(
                 raise SegmentError(f"{path}: frame {i} arrived after frame {expected - 1}")
             expected += 1
             blobs, fore = model.detect(gray)
+            detected.append(len(blobs))
             obs = tracker.update(i, blobs, gray)
             placed = []  # (slot, x0, y0, mask), painted in slot order by the spool
             row, fx, fy, ff, fg = [], [], [], [], []
@@ -287,6 +297,7 @@ def segment_video(
         n_frames = len(shapes)
         if n_frames == 0:
             raise SegmentError(f"{path}: the video has no frames")
+        _check_agent_count(detected, n_agents, config.agents_mode, path)
         cx_a, cy_a = np.array(cx, float), np.array(cy, float)
         found = int(np.isfinite(cx_a).sum())
         if found == 0:
@@ -348,6 +359,33 @@ def segment_video(
             "write_s": round(t_end - t_relink, 3),
         },
     }
+
+
+def _check_agent_count(detected: list[int], n_agents: int, mode: str, path) -> None:
+    """Warn when the blobs found per frame disagree with the project's ``agents``.
+
+    Touching animals share a blob, so fewer blobs than agents in some frames is normal; but
+    more blobs than agents in a typical frame, or (``agents_mode: fixed``) fewer in nearly
+    every frame, means the count is wrong for this video (or the segmentation is).
+    """
+    counts = np.asarray(detected)
+    typical, high = float(np.median(counts)), int(np.percentile(counts, 95))
+    if typical > n_agents:
+        log.warning(
+            "%s: a typical frame has %g separate foreground blobs, but the project has "
+            "agents: %d; check agents (or the segment threshold / min_area_fraction)",
+            path,
+            typical,
+            n_agents,
+        )
+    elif mode == "fixed" and high < n_agents:
+        log.warning(
+            "%s: at most %d foreground blob(s) in 95%% of frames, but the project has "
+            "agents: %d; check agents (or use agents_mode: variable)",
+            path,
+            high,
+            n_agents,
+        )
 
 
 def _with_context(path, context: int):
