@@ -335,7 +335,12 @@ def test_a_frame_range_runs_through_segment_discover_and_heatmaps(tmp_path):
     path = make_dataset(tmp_path, SynthConfig(frames=20, videos=2, width=96, height=64, seed=4))
     data = yaml.safe_load(path.read_text())
     data["device"] = "cpu"
-    data["videos"] = [dict(data["videos"][0], frames=[5, None])]
+    video = dict(data["videos"][0], frames=[5, None])
+    for key in ("labels", "keypoints_gt", "masks_gt"):
+        # The synthetic ground truth numbers the file's frames, not the range's: a run refuses
+        # it (its frames 15..19 would lie past the video's end), and these stages do not read it.
+        video.pop(key)
+    data["videos"] = [video]
     data["stages"] = {"discover": dict(TINY_STAGE)}
     path.write_text(yaml.safe_dump(data))
     stages = [SEGMENT, DISCOVER, HEATMAPS]
