@@ -5,7 +5,7 @@ ground-truth masks (``masks_gt``). Each is read here for its schema (required co
 their types), its rows for the video, its frame numbers against the video's frame count and,
 for keypoints and masks, its coordinates or frame size against the video's frame size.
 ``bkind run`` does this for every video it covers before any stage runs, ``bkind check`` does
-only this, and ``bkind import`` does it for the files it writes: a labels file without a
+only this, and ``bkind import`` does it for the tables it writes: a labels file without a
 ``behavior`` column then fails in a second, not after hours of segmentation and training.
 
 Errors (:class:`InputError`) name the file, the video, the column and the numbers. A small
@@ -28,7 +28,7 @@ import pyarrow.parquet as pq
 
 from pipeline.config import Project, VideoSpec
 from pipeline.errors import BkindError
-from pipeline.video import VideoInfo, VideoSource, probe
+from pipeline.video import VideoInfo, probe
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +56,7 @@ def _read(path: Path, what: str, columns: Sequence[str] | None = None) -> pa.Tab
         raise InputError(f"{path}: {what} is not a readable Parquet file ({exc})") from exc
 
 
-def _require(table: pa.Table, path: Path, what: str, columns: Sequence[str]) -> None:
+def _require(table: pa.Table, path: Path | str, what: str, columns: Sequence[str]) -> None:
     missing = [c for c in columns if c not in table.schema.names]
     if missing:
         raise InputError(
@@ -69,7 +69,7 @@ def _type_name(t: pa.DataType) -> str:
     return "text" if pa.types.is_string(t) or pa.types.is_large_string(t) else str(t)
 
 
-def _integers(table: pa.Table, column: str, path: Path, what: str) -> np.ndarray:
+def _integers(table: pa.Table, column: str, path: Path | str, what: str) -> np.ndarray:
     """The integer values of ``column``; an error names a non-integer type or value."""
     col = table.column(column)
     if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
@@ -92,7 +92,7 @@ def _integers(table: pa.Table, column: str, path: Path, what: str) -> np.ndarray
     return values.astype(np.int64)
 
 
-def _numbers(table: pa.Table, column: str, path: Path, what: str) -> np.ndarray:
+def _numbers(table: pa.Table, column: str, path: Path | str, what: str) -> np.ndarray:
     """The values of a numeric column as float64 (nulls as NaN)."""
     col = table.column(column)
     if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
@@ -105,7 +105,7 @@ def _numbers(table: pa.Table, column: str, path: Path, what: str) -> np.ndarray:
     return col.to_numpy(zero_copy_only=False).astype(np.float64)
 
 
-def _rows_of(table: pa.Table, path: Path, what: str, video_id: str) -> pa.Table:
+def _rows_of(table: pa.Table, path: Path | str, what: str, video_id: str) -> pa.Table:
     """The rows of ``video_id`` when the table has a ``video_id`` column (else all of them)."""
     if "video_id" not in table.schema.names:
         return table
@@ -121,7 +121,7 @@ def _rows_of(table: pa.Table, path: Path, what: str, video_id: str) -> pa.Table:
 
 
 def _frame_range(
-    frames: np.ndarray, n_frames: int, path: Path, what: str, video_id: str
+    frames: np.ndarray, n_frames: int, path: Path | str, what: str, video_id: str
 ) -> list[str]:
     """Check frame numbers against a video of ``n_frames`` frames; warnings for an overhang."""
     if frames.size == 0:
@@ -142,7 +142,12 @@ def _frame_range(
 
 
 def _point_range(
-    x: np.ndarray, y: np.ndarray, frames: np.ndarray, info: VideoInfo, path: Path, video_id: str
+    x: np.ndarray,
+    y: np.ndarray,
+    frames: np.ndarray,
+    info: VideoInfo,
+    path: Path | str,
+    video_id: str,
 ) -> list[str]:
     """Check visible points against the frame size; warnings for points just outside it."""
     w, h = info.width, info.height
@@ -162,8 +167,10 @@ def _point_range(
     return [msg]
 
 
-def check_labels(table: pa.Table, path: Path, video_id: str, info: VideoInfo) -> list[str]:
+def check_labels(table: pa.Table, path: Path | str, video_id: str, info: VideoInfo) -> list[str]:
     """Check a labels table (contract: video_id, frame, behavior) against its video.
+
+    ``path`` names the table's source in messages (a file, or what an import reads).
 
     Returns
     -------
@@ -185,7 +192,7 @@ def check_labels(table: pa.Table, path: Path, video_id: str, info: VideoInfo) ->
     return _frame_range(frames, info.n_frames, path, what, video_id)
 
 
-def check_keypoints(table: pa.Table, path: Path, video_id: str, info: VideoInfo) -> list[str]:
+def check_keypoints(table: pa.Table, path: Path | str, video_id: str, info: VideoInfo) -> list[str]:
     """Check a keypoints_gt table (frame, agent, keypoint, x, y, optional visible).
 
     Frames and coordinates are checked over the visible points (finite x and y, and
@@ -274,52 +281,26 @@ def check_masks(path: Path, video_id: str, info: VideoInfo) -> list[str]:
     return _frame_range(frames, info.n_frames, path, what, video_id)
 
 
-def check_tables(
-    source: VideoSource,
-    video_id: str,
-    fps: float | None = None,
-    labels: tuple[Path, pa.Table] | None = None,
-    keypoints: tuple[Path, pa.Table] | None = None,
-    masks: Path | None = None,
-    open_video: bool = False,
-) -> list[str]:
-    """Check one video's side inputs (as ``(file, table)``, masks as a file) against it.
-
-    The video is probed (frame count and size from the container; a frame folder's count is
-    exact, and its file names are checked): when it has side inputs, or always with
-    ``open_video``. The importers call this on the tables they are about to write.
-    """
-    if labels is None and keypoints is None and masks is None and not open_video:
-        return []
-    info = probe(source, fps)
-    warnings: list[str] = []
-    if labels is not None:
-        warnings += check_labels(labels[1], labels[0], video_id, info)
-    if keypoints is not None:
-        warnings += check_keypoints(keypoints[1], keypoints[0], video_id, info)
-    if masks is not None:
-        warnings += check_masks(masks, video_id, info)
-    return warnings
-
-
 def check_video(video: VideoSpec, open_video: bool = False) -> list[str]:
     """Check the labels, keypoints_gt and masks_gt files of one project video; warnings.
 
-    ``open_video``: open the video even when it has no side input (``bkind check``).
+    The video is probed (frame count and size from the container; a frame folder's count is
+    exact, and its file names are checked) when it has side inputs, or always with
+    ``open_video`` (``bkind check``).
     """
-
-    def table(path: Path | None, what: str) -> tuple[Path, pa.Table] | None:
-        return None if path is None else (path, _read(path, what))
-
-    return check_tables(
-        video.source,
-        video.id,
-        video.fps,
-        labels=table(video.labels, "labels"),
-        keypoints=table(video.keypoints_gt, "keypoints_gt"),
-        masks=video.masks_gt,
-        open_video=open_video,
-    )
+    files = (video.labels, video.keypoints_gt, video.masks_gt)
+    if all(f is None for f in files) and not open_video:
+        return []
+    info = probe(video.source, video.fps)
+    warnings: list[str] = []
+    if video.labels is not None:
+        warnings += check_labels(_read(video.labels, "labels"), video.labels, video.id, info)
+    if video.keypoints_gt is not None:
+        table = _read(video.keypoints_gt, "keypoints_gt")
+        warnings += check_keypoints(table, video.keypoints_gt, video.id, info)
+    if video.masks_gt is not None:
+        warnings += check_masks(video.masks_gt, video.id, info)
+    return warnings
 
 
 def check_inputs(

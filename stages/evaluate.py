@@ -222,8 +222,8 @@ def _visible(gt):
     return gt[ok]
 
 
-def _gt_problem(gt_videos: list[VideoSpec], gts: dict) -> str | None:
-    """Why the ground truth cannot score a regression (None if it can); warns of a mismatch.
+def _gt_problem(gt_videos: list[VideoSpec], gts: dict, notes: list[str]) -> str | None:
+    """Why the ground truth cannot score a regression (None if it can); notes a mismatch.
 
     Without a visible point on one side, or with no keypoint name that train and test share,
     every score would be NaN "over 0 points".
@@ -245,11 +245,9 @@ def _gt_problem(gt_videos: list[VideoSpec], gts: dict) -> str | None:
             f"test: {only_test})"
         )
     if only_train or only_test:
-        logger.warning(
-            "evaluate: keypoint names differ between train and test ground truth "
-            "(only train: %s; only test: %s); those points are not scored",
-            only_train,
-            only_test,
+        notes.append(
+            "keypoint names differ between train and test ground truth (only train: "
+            f"{only_train}; only test: {only_test}): those points are not scored"
         )
     return None
 
@@ -280,7 +278,7 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
     tracks = {v.id: ctx.read_frame("segment", "tracks", v.id) for v in gt_videos}
     for v in gt_videos:
         gts[v.id] = _within_video(gts[v.id], tracks[v.id], v, notes)
-    problem = _gt_problem(gt_videos, gts)
+    problem = _gt_problem(gt_videos, gts, notes)
     if problem:
         notes.append(f"keypoint regression skipped: {problem}")
         return []

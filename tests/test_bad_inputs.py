@@ -484,6 +484,15 @@ CASES = [
         kind="warning",
     ),
     Case(
+        "train-and-test-keypoint-names-differ-in-part",
+        lambda r: evaluate_with(
+            r, lambda df: df.assign(keypoint=df.keypoint.replace("nose", "snout"))
+        ),
+        r"keypoint names differ between train and test ground truth \(only train: \['nose'\]; "
+        r"only test: \['snout'\]\): those points are not scored",
+        kind="warning",
+    ),
+    Case(
         "test-ground-truth-all-nan",
         lambda r: evaluate_with(r, lambda df: df.assign(x=np.nan, y=np.nan)),
         r"keypoint regression skipped: the test ground truth \(.*gt/v2\.parquet\) has no "

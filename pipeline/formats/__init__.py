@@ -436,28 +436,31 @@ def _checked(v: ImportedVideo) -> ImportedVideo:
     recording when the video is a part of it); a small overhang is a warning. Keypoint rows
     past the video's end are dropped, so the ground truth covers the video only.
     """
-    from pipeline.inputs import InputError, check_tables
+    from pipeline.inputs import InputError, check_keypoints, check_labels
     from pipeline.video import Clip, probe
 
     source = v.path if v.frames is None else Clip(v.path, v.frames[0], v.frames[1])
-    where = Path(f"{v.source} (video {v.path}{'' if v.frames is None else f' {v.frames}'})")
+    where = f"{v.source} (video {v.path}{'' if v.frames is None else f' {v.frames}'})"
+    info = probe(source, v.fps)
+    warnings: list[str] = []
     try:
-        warnings = check_tables(
-            source,
-            v.id,
-            v.fps,
-            labels=None if v.labels is None else (where, v.labels),
-            keypoints=None if v.keypoints is None else (where, v.keypoints),
-        )
+        if v.labels is not None:
+            warnings += check_labels(v.labels, where, v.id, info)
+        if v.keypoints is not None:
+            warnings += check_keypoints(v.keypoints, where, v.id, info)
     except InputError as exc:
         raise FormatError(str(exc)) from None
     for w in warnings:
         log.warning("%s", w)
-    n = probe(source, v.fps).n_frames
-    if v.keypoints is not None and n > 0:
-        keep = np.asarray(v.keypoints.column("frame").to_numpy(zero_copy_only=False)) < n
+    if v.keypoints is not None and info.n_frames > 0:
+        keep = v.keypoints.column("frame").to_numpy(zero_copy_only=False) < info.n_frames
         if not keep.all():
-            log.info("%s: %d keypoint rows past frame %d dropped", v.id, int((~keep).sum()), n - 1)
+            log.info(
+                "%s: %d keypoint rows past frame %d dropped",
+                v.id,
+                int((~keep).sum()),
+                info.n_frames - 1,
+            )
             v = dataclasses.replace(v, keypoints=v.keypoints.filter(pa.array(keep)))
     return v
 
