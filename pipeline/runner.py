@@ -119,14 +119,22 @@ def schema_hash(stage: Stage) -> str:
 
 
 class Runner:
-    """Staleness checks and execution for one project and one list of stages."""
+    """Staleness checks and execution for one project and one list of stages.
+
+    Parameters
+    ----------
+    project
+        The loaded project.
+    stages
+        The stage declarations, in order (default: the product's).
+    check_inputs
+        Check the videos' side inputs before each :meth:`run` (see there). ``False`` only
+        where the videos are stand-ins that cannot be opened (the tests' toy projects).
+    """
 
     def __init__(
         self, project: Project, stages: Sequence[Stage] | None = None, check_inputs: bool = True
     ):
-        """``check_inputs``: check the videos' side inputs before each :meth:`run` (see there);
-        ``False`` only where the videos are stand-ins that cannot be probed (tests' toy
-        projects) or the inputs were checked already."""
         self.check_inputs = check_inputs
         if stages is None:
             from stages import STAGES

@@ -1,17 +1,15 @@
 """Check a project without running anything (``bkind check PROJECT.yaml``).
 
 Loads the project file (keys, types, paths, video ids), opens every video (frame count, size,
-the file names of a frame folder) and reads every labels, keypoints_gt and masks_gt file for its schema, its rows and its frame and coordinate ranges against the
-video: what ``bkind run`` checks before any stage runs. Exit code 0 when everything is
-usable (warnings are printed), 1 with one line per bad file otherwise.
+the file names of a frame folder) and reads every labels, keypoints_gt and masks_gt file for
+its schema, its rows and its frame and coordinate ranges against the video: what ``bkind run``
+checks before any stage runs. Exit code 0 when everything is usable (warnings are logged), 1
+with one line per bad file otherwise.
 """
 
 from __future__ import annotations
 
 import argparse
-import logging
-
-log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
