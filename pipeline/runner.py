@@ -52,10 +52,12 @@ class UnitStatus:
     video: str | None
     state: str  # fresh | stale | missing | running
     reasons: list[str] = field(default_factory=list)
+    warning: str | None = None  # what the unit's last run warned about (its manifest's info)
 
     @property
     def label(self) -> str:
-        return self.state + (f" ({'; '.join(self.reasons)})" if self.reasons else "")
+        label = self.state + (f" ({'; '.join(self.reasons)})" if self.reasons else "")
+        return label + (f" WARNING: {self.warning}" if self.warning else "")
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -252,7 +254,8 @@ class Runner:
             if current_hash(rec, self.project.workdir) != rec["hash"]:
                 reasons.append(f"output {rec['path']} modified or missing")
                 break
-        return UnitStatus(stage.name, video, "stale" if reasons else "fresh", reasons)
+        warning = None if reasons else (man.get("info") or {}).get("warning")
+        return UnitStatus(stage.name, video, "stale" if reasons else "fresh", reasons, warning)
 
     def active_upstream(self, stage: Stage) -> tuple[str, ...]:
         """Upstream stages that ``stage`` reads with the project's settings."""

@@ -6,7 +6,8 @@
 masks made by other tools (:mod:`stages.segment.importers`): ``deva``, ``sam2``, ``coco-rle``
 and ``label-png``; their ids are mapped onto stable agent slots 1..N.
 
-Outputs per video (see :data:`TRACKS_SCHEMA` and :data:`pipeline.masks.MASKS_SCHEMA`):
+Outputs per video (see :data:`TRACKS_SCHEMA`, :data:`QUALITY_SCHEMA` and
+:data:`pipeline.masks.MASKS_SCHEMA`):
 
 ``<video>.masks.parquet``
     One row per frame, a lossless PNG label map (0 background, n = agent slot n).
@@ -27,6 +28,12 @@ Outputs per video (see :data:`TRACKS_SCHEMA` and :data:`pipeline.masks.MASKS_SCH
     backwards for a whole run is given the opposite heading. ``score`` is
     ``exp(-cost)`` of the identity assignment for ``method: background`` (1 = the detection
     continues the agent perfectly) and the source's score for imports (1.0 when it has none).
+``<video>.quality.parquet``
+    How the masks went (:mod:`stages.segment.quality`): per agent slot, the share of frames it
+    was found, merged, uncertain, relinked, its longest motionless run, how often it sat still
+    while something moved where no agent was tracked (a ghost), and its mask-area drift. When
+    these look wrong the stage logs a one-line warning, which the manifest keeps (``info.warning``)
+    and ``bkind status`` shows.
 
 Flag bits of ``tracks.flags`` (an ``int32`` bit field):
 
@@ -92,6 +99,36 @@ TRACKS_SCHEMA = pa.schema(
         ("flags", pa.int32()),
     ]
 )
+
+QUALITY_SCHEMA = pa.schema(
+    [
+        ("video_id", pa.string()),
+        ("agent", pa.int16()),
+        ("frames", pa.int32()),
+        ("found", pa.float32()),
+        ("merged", pa.float32()),
+        ("uncertain", pa.float32()),
+        ("relinked", pa.float32()),
+        ("still_s", pa.float32()),
+        ("ghost_like", pa.float32()),
+        ("untracked_motion", pa.float32()),
+        ("area_drift", pa.float32()),
+    ]
+)
+"""Columns of ``<video>.quality.parquet`` (one row per agent slot, plus ``agent = 0``).
+
+Shares are fractions of the video's frames. Agent rows: ``found`` (the agent has a mask),
+``merged``, ``uncertain``, ``relinked`` (its flags), ``still_s`` (its longest motionless run, in
+seconds), ``ghost_like`` (frames inside motionless runs of at least :data:`stages.segment.quality.STILL_RUN_S` seconds
+in which something animal-sized changed where no agent was), ``area_drift`` (largest over
+smallest median mask area of the video's tenths, at least 1 s each, in frames where the agent
+is not merged with another; 1 = steady). ``agent = 0`` is the video:
+``found`` is the share of frames with *every* agent found, ``merged`` / ``uncertain`` /
+``relinked`` the share of frames where any agent has the flag, ``still_s``, ``ghost_like`` and
+``area_drift`` the worst agent's, and ``untracked_motion`` the share of frames in which
+something animal-sized changed where no agent was (NaN on agent rows, and for imported masks,
+which are measured without the video).
+"""
 
 METHODS = ("background", "deva", "sam2", "coco-rle", "label-png")
 IMPORT_METHODS = METHODS[1:]
@@ -347,7 +384,11 @@ STAGE = Stage(
     upstream=(),
     per_video=True,
     config=SegmentConfig,
-    artifacts=(Artifact("masks", MASKS_SCHEMA), Artifact("tracks", TRACKS_SCHEMA)),
+    artifacts=(
+        Artifact("masks", MASKS_SCHEMA),
+        Artifact("tracks", TRACKS_SCHEMA),
+        Artifact("quality", QUALITY_SCHEMA),
+    ),
     run="stages.segment.run:run",
     code=("stages.segment", "pipeline.video", "pipeline.masks"),
     inputs=_inputs,

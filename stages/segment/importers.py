@@ -697,6 +697,7 @@ def import_masks(
     flags = tracks.column("flags").to_numpy()
     return {
         "tracks": tracks,
+        "fps": info.fps,
         "frames": frames_seen,
         "method": method,
         "source": str(source),

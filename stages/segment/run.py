@@ -31,6 +31,7 @@ from stages.segment import RELINKED, SegmentConfig
 from stages.segment.background import SegmentError, fit_background
 from stages.segment.heading import heading_lag
 from stages.segment.measure import ABSENT_SHAPE, TrackRows, core_shape, measure
+from stages.segment.quality import ChangeMeter, lag_frames, quality_table, quality_warning
 from stages.segment.tracking import Tracker, relink
 
 log = logging.getLogger(__name__)
@@ -66,7 +67,18 @@ def run(ctx: StageContext) -> None:
             masks_writer=lambda: ctx.table_writer("masks"),
             fps=ctx.video.fps,
         )
-    ctx.write_table("tracks", info.pop("tracks"))
+    tracks = info.pop("tracks")
+    ctx.write_table("tracks", tracks)
+    elsewhere = info.pop("elsewhere", None)
+    fps = info.pop("fps")
+    quality = quality_table(
+        ctx.video.id, tracks, ctx.project.agents, fps, info.get("animal_area"), elsewhere
+    )
+    ctx.write_table("quality", quality)
+    warning = quality_warning(ctx.video.id, quality)
+    if warning is not None:
+        log.warning("%s", warning)
+        info["warning"] = warning
     info["seconds"] = round(time.perf_counter() - t0, 3)
     ctx.info.update(info)
 
@@ -233,6 +245,10 @@ def segment_video(
         split_thin=config.split_thin,
     )
     video_info = probe(source, fps)
+    change = ChangeMeter(
+        model.height, model.width, model.animal_area, model.threshold, lag_frames(video_info.fps)
+    )
+    elsewhere = []  # per frame: area changed where no agent is (see stages.segment.quality)
     n_hint = video_info.n_frames if stop is None else stop
     t_fit = time.perf_counter()
     spool = _ProvisionalMasks(work_dir, video_id, model.height, model.width, n_agents)
@@ -275,6 +291,8 @@ def segment_video(
                 bright = float(gray[seg.y0 : y1, seg.x0 : x1][seg.mask].mean())
                 ff.append((shape.area, bright, shape.major))
                 fg.append(o.group)
+            boxes = [(x0, y0, x0 + m.shape[1], y0 + m.shape[0]) for _, x0, y0, m in placed]
+            elsewhere.append(change.update(gray, boxes))
             if i >= skip and (keep is None or i < skip + keep):  # context frames: no masks
                 spool.add(i, placed)
             shapes.append(row)
@@ -331,6 +349,8 @@ def segment_video(
     t_end = time.perf_counter()
     return {
         "tracks": tracks,
+        "elsewhere": np.array(elsewhere[skip : skip + n_frames]),
+        "fps": video_info.fps,
         "frames": n_frames,
         "method": "background",
         "background": config.background,

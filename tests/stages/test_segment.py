@@ -232,7 +232,8 @@ def test_synth_world_same_appearance_touching(tmp_path):
     project = load_project(project_path)
     runner = Runner(project)
     video = project.videos[0]
-    runner.run_unit(runner.stages["segment"], video.id)
+    manifest = runner.run_unit(runner.stages["segment"], video.id)
+    assert "warning" not in manifest["info"]  # the mask-quality check sees nothing wrong
     pred = project.workdir / "segment" / f"{video.id}.masks.parquet"
     _, gt = read_masks(video.masks_gt)
     kernel = np.ones((3, 3), np.uint8)
@@ -410,7 +411,7 @@ def test_declaration_inputs(tmp_path):
     assert (tmp_path / "deva" / "v").resolve() in inputs
     assert (tmp_path / "deva" / "v" / "Annotations").resolve() in inputs
     assert STAGE.name == "segment" and STAGE.upstream == () and STAGE.per_video
-    assert [a.name for a in STAGE.artifacts] == ["masks", "tracks"]
+    assert [a.name for a in STAGE.artifacts] == ["masks", "tracks", "quality"]
     assert SegmentConfig().method == "background"
 
 

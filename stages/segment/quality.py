@@ -1,0 +1,272 @@
+"""Per-video mask quality: a summary table and a warning in plain words when masks look wrong.
+
+A green run can still track the wrong things: animals that rest long enough to be part of the
+background are not found, and the spot where an animal rested can be tracked as an animal
+(a *ghost*) while the animal walks elsewhere. This module measures, per agent slot, how often
+the agent was found, merged, uncertain or relinked, how long it stayed motionless, and how
+often it stayed motionless while something animal-sized changed where no agent was (what a
+ghost does: the real animal moves, untracked), plus the drift of its mask area; and it words
+the results a biologist can act on (:func:`quality_warning`).
+
+The "change where no agent is" signal is measured during segmentation by
+:class:`ChangeMeter` (frame differences on a coarse grid, outside every agent's box).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import cv2
+import numpy as np
+import pyarrow as pa
+
+from stages.segment import ABSENT, MERGED, QUALITY_SCHEMA, RELINKED, UNCERTAIN
+
+MISSING_SHARE = 0.05
+"""Warn when an agent is missing in more than this share of frames."""
+GHOST_SHARE = 0.05
+"""Warn when an agent is ghost-like (see :data:`QUALITY_SCHEMA`) in more than this share."""
+UNTRACKED_SHARE = 0.05
+"""Warn when something animal-sized changes where no agent is in more than this share."""
+AREA_DRIFT = 2.0
+"""Warn when an agent's median mask area changes more than this factor across the video."""
+STILL_RUN_S = 2.0
+"""Motionless runs shorter than this (seconds) do not count as ghost-like."""
+STILL_LENGTHS = 0.05
+"""Motionless: the centroid moved less than this many animal lengths over :data:`LAG_S`."""
+LAG_S = 0.5
+"""Time step (seconds) over which motion and frame change are measured."""
+CHANGE_AREA = 0.5
+"""A frame changes where no agent is when at least this share of an animal's area changed."""
+
+
+def lag_frames(fps: float) -> int:
+    """Frames in :data:`LAG_S` seconds at ``fps`` (at least 1)."""
+    return max(1, round(LAG_S * fps))
+
+
+class ChangeMeter:
+    """Area (pixels) that changed since :func:`lag_frames` frames ago where no agent is.
+
+    Frames are averaged over cells of about a quarter animal length (which divides the
+    pixel noise by the cell side, so a threshold of half the foreground threshold stays far
+    above noise) and compared with the frame ``lag`` frames before; cells inside any agent's
+    box, now or then, widened by one cell, are left out.
+
+    Parameters
+    ----------
+    height, width
+        Frame size.
+    animal_area
+        Area of one animal (pixels).
+    threshold
+        The background model's foreground threshold (grey levels).
+    lag
+        Frames between the compared frames.
+    """
+
+    def __init__(self, height: int, width: int, animal_area: float, threshold: float, lag: int):
+        self.cell = max(3, round(math.sqrt(max(animal_area, 1.0)) / 4))
+        self.shape = (max(1, width // self.cell), max(1, height // self.cell))  # cv2: (w, h)
+        self.sx, self.sy = width / self.shape[0], height / self.shape[1]
+        self.level = max(0.5 * threshold, 1.0)
+        self.lag = lag
+        self._past: deque = deque(maxlen=lag)
+
+    def update(self, gray: np.ndarray, boxes: list[tuple[int, int, int, int]]) -> float:
+        """Add a frame and its agents' boxes ``(x0, y0, x1, y1)``; return the changed area."""
+        small = cv2.resize(gray, self.shape, interpolation=cv2.INTER_AREA)
+        cells = [self._cells(b) for b in boxes]
+        changed = 0.0
+        if len(self._past) == self.lag:
+            old, old_cells = self._past[0]
+            diff = cv2.absdiff(small, old) > self.level
+            for x0, y0, x1, y1 in cells + old_cells:
+                diff[y0:y1, x0:x1] = False
+            changed = float(diff.sum()) * self.sx * self.sy
+        self._past.append((small, cells))
+        return changed
+
+    def _cells(self, box: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
+        x0, y0, x1, y1 = box
+        return (
+            max(0, int(x0 / self.sx) - 1),
+            max(0, int(y0 / self.sy) - 1),
+            int(math.ceil(x1 / self.sx)) + 1,
+            int(math.ceil(y1 / self.sy)) + 1,
+        )
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """``(start, stop)`` of each run of True in a boolean array."""
+    padded = np.concatenate([[False], mask, [False]]).astype(np.int8)
+    edges = np.flatnonzero(np.diff(padded))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
+
+
+def _area_drift(area: np.ndarray, alone: np.ndarray, part: int) -> float:
+    """Largest over smallest median area of the video's parts of ``part`` frames.
+
+    Only frames where the agent is found on its own (``alone``: not merged with another)
+    count, and a part counts when a fifth of its frames (at least 3) do.
+    """
+    medians = []
+    for s in range(0, len(area), part):
+        a, ok = area[s : s + part], alone[s : s + part]
+        if ok.sum() >= max(3, 0.2 * len(ok)):
+            medians.append(float(np.median(a[ok])))
+    if len(medians) < 2 or min(medians) <= 0:
+        return 1.0
+    return max(medians) / min(medians)
+
+
+def quality_table(
+    video_id: str,
+    tracks: pa.Table,
+    n_agents: int,
+    fps: float,
+    animal_area: float | None = None,
+    elsewhere: np.ndarray | None = None,
+) -> pa.Table:
+    """The quality summary of one video (see :data:`QUALITY_SCHEMA`).
+
+    Parameters
+    ----------
+    video_id
+        Id written into every row.
+    tracks
+        The video's tracks table (:data:`stages.segment.TRACKS_SCHEMA`), frames from 0.
+    n_agents
+        Agent slots.
+    fps
+        Frame rate (sets the motion time step and the run durations).
+    animal_area
+        Area of one animal (pixels); ``None``: the median area of the found masks.
+    elsewhere
+        Per frame, the area that changed where no agent was (:class:`ChangeMeter`);
+        ``None`` when not measured (ghost-like and untracked-motion figures are then NaN).
+    """
+    frame = tracks.column("frame").to_numpy()
+    agent = tracks.column("agent").to_numpy().astype(int)
+    n_frames = int(frame.max()) + 1 if len(frame) else 0
+    if n_frames == 0:
+        raise ValueError(f"{video_id}: no tracks to summarise")
+    shape = (n_agents, n_frames)
+    flags = np.full(shape, ABSENT, np.int64)
+    cx = np.full(shape, np.nan)
+    cy = np.full(shape, np.nan)
+    area = np.zeros(shape)
+    keep = (agent >= 1) & (agent <= n_agents)
+    idx = (agent[keep] - 1, frame[keep])
+    flags[idx] = tracks.column("flags").to_numpy()[keep]
+    cx[idx] = tracks.column("cx").to_numpy(zero_copy_only=False)[keep]
+    cy[idx] = tracks.column("cy").to_numpy(zero_copy_only=False)[keep]
+    area[idx] = tracks.column("area").to_numpy()[keep]
+    present = (flags & ABSENT) == 0
+    if animal_area is None:
+        animal_area = float(np.median(area[present])) if present.any() else 1.0
+    length = math.sqrt(max(animal_area, 1.0))
+    lag = lag_frames(fps)
+    part = max(round(fps), -(-n_frames // 10))  # tenths of the video, at least 1 s each
+    changing = None
+    if elsewhere is not None:
+        if len(elsewhere) != n_frames:
+            raise ValueError(
+                f"{video_id}: {len(elsewhere)} frame-change values for {n_frames} frames"
+            )
+        changing = np.asarray(elsewhere) >= CHANGE_AREA * animal_area
+    nan = float("nan")
+    rows = []
+    for a in range(n_agents):
+        moved = np.full(n_frames, np.inf)
+        moved[lag:] = np.hypot(cx[a, lag:] - cx[a, :-lag], cy[a, lag:] - cy[a, :-lag])
+        still = moved < STILL_LENGTHS * length  # NaN (absent) compares False
+        runs = _runs(still)
+        # A motionless run covers the lag window that ends at its first frame, too.
+        longest = max((b - s + lag for s, b in runs), default=0)
+        ghost = nan
+        if changing is not None:
+            ghost_frames = sum(
+                int(changing[max(0, s - lag) : b].sum())
+                for s, b in runs
+                if b - s + lag >= STILL_RUN_S * fps
+            )
+            ghost = ghost_frames / n_frames
+        rows.append(
+            {
+                "agent": a + 1,
+                "found": float(present[a].mean()),
+                "merged": float(((flags[a] & MERGED) > 0).mean()),
+                "uncertain": float(((flags[a] & UNCERTAIN) > 0).mean()),
+                "relinked": float(((flags[a] & RELINKED) > 0).mean()),
+                "still_s": longest / fps,
+                "ghost_like": ghost,
+                "untracked_motion": nan,
+                "area_drift": _area_drift(area[a], present[a] & ((flags[a] & MERGED) == 0), part),
+            }
+        )
+    video = {
+        "agent": 0,
+        "found": float(present.all(axis=0).mean()),
+        "merged": float(((flags & MERGED) > 0).any(axis=0).mean()),
+        "uncertain": float(((flags & UNCERTAIN) > 0).any(axis=0).mean()),
+        "relinked": float(((flags & RELINKED) > 0).any(axis=0).mean()),
+        "still_s": max(r["still_s"] for r in rows),
+        "ghost_like": nan if changing is None else max(r["ghost_like"] for r in rows),
+        "untracked_motion": nan if changing is None else float(changing.mean()),
+        "area_drift": max(r["area_drift"] for r in rows),
+    }
+    rows = [video, *rows]
+    columns = {"video_id": [video_id] * len(rows), "frames": [n_frames] * len(rows)}
+    for name in QUALITY_SCHEMA.names:
+        if name not in columns:
+            columns[name] = [r[name] for r in rows]
+    return pa.table(columns, schema=QUALITY_SCHEMA)
+
+
+def _percent(share: float) -> str:
+    return f"{100 * share:.0f}%" if share >= 0.01 else f"{100 * share:.1f}%"
+
+
+def quality_warning(video_id: str, quality: pa.Table) -> str | None:
+    """One line saying, in plain words, what looks wrong with a video's masks (``None``: nothing).
+
+    Parameters
+    ----------
+    video_id
+        The video, named in the line.
+    quality
+        Its :func:`quality_table`.
+    """
+    rows = quality.to_pylist()
+    problems = []
+    for r in rows[1:]:
+        if 1.0 - r["found"] > MISSING_SHARE:
+            problems.append(
+                f"animal {r['agent']} was not found in {_percent(1 - r['found'])} of frames"
+            )
+    ghosts = [r for r in rows[1:] if r["ghost_like"] > GHOST_SHARE]  # NaN compares False
+    for r in ghosts:
+        problems.append(
+            f"animal {r['agent']} sits motionless in {_percent(r['ghost_like'])} of frames "
+            "while something moves where no animal is tracked (it may be a ghost: the spot "
+            "where an animal rested, not an animal)"
+        )
+    video = rows[0]
+    if video["untracked_motion"] > UNTRACKED_SHARE and not ghosts:  # a ghost says it already
+        problems.append(
+            f"something animal-sized moves where no animal is tracked in "
+            f"{_percent(video['untracked_motion'])} of frames"
+        )
+    for r in rows[1:]:
+        if r["area_drift"] > AREA_DRIFT:
+            problems.append(f"animal {r['agent']}'s mask size changes {r['area_drift']:.1f}-fold")
+    if not problems:
+        return None
+    return (
+        f"video {video_id}: masks look wrong: "
+        + "; ".join(problems)
+        + " (animals that rest may be part of the background: check the masks, or set "
+        "stages.segment options)"
+    )

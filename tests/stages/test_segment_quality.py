@@ -1,0 +1,153 @@
+"""The segment stage's mask-quality summary and its warning (issue 15)."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.config import load_project
+from pipeline.runner import Runner
+from stages.segment import ABSENT, QUALITY_SCHEMA, TRACKS_SCHEMA
+from stages.segment.quality import quality_table, quality_warning
+from tests.stages.test_segment import H, W, ellipse_world, run_segment, write_frames, write_project
+
+
+def resting_world(
+    n_frames: int = 90, rest: tuple[int, int] = (0, 60), seed: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frames and label maps of two ellipses that rest side by side during ``rest`` frames.
+
+    Outside the rest bout they walk: away from the resting spot after it, towards it before.
+    """
+    rng = np.random.default_rng(seed)
+    tex = cv2.GaussianBlur(rng.normal(0, 1, (H, W)).astype(np.float32), (0, 0), 3)
+    base = np.clip(160 + 40 * tex, 0, 255)
+    frames = np.zeros((n_frames, H, W, 3), np.uint8)
+    labels = np.zeros((n_frames, H, W), np.uint8)
+    r0, r1 = rest
+    spots = [(40.0, 40.0), (40.0, 90.0)]
+    for t in range(n_frames):
+        # distance walked from the resting spot (0 while resting), 1.5 px per frame
+        d = 1.5 * (t - r1 + 1 if t >= r1 else (r0 - t if t < r0 else 0))
+        img = base.copy()
+        lab = np.zeros((H, W), np.uint8)
+        for k, (x, y) in enumerate(spots, start=1):
+            m = np.zeros((H, W), np.uint8)
+            cx = min(x + d, W - 22)
+            cv2.ellipse(m, (round(cx), round(y)), (18, 8), 3 * math.sin(t / 7), 0, 360, 1, -1)
+            inside = (m > 0) & (lab == 0)
+            lab[inside] = k
+            img[inside] = 70
+        img = img + rng.normal(0, 3, (H, W))
+        frames[t] = np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+        labels[t] = lab
+    return frames, labels
+
+
+def _segment(tmp_path, frames, segment=None):
+    video = write_frames(tmp_path / "frames", frames)
+    project = write_project(tmp_path, {"v": video}, segment=segment)
+    manifest, out = run_segment(project)
+    return project, manifest, pq.read_table(out / "v.quality.parquet")
+
+
+def test_a_normal_video_gives_a_quality_summary_and_no_warning(tmp_path, caplog):
+    frames, _ = ellipse_world(n_frames=60)
+    with caplog.at_level(logging.WARNING):
+        project, manifest, quality = _segment(tmp_path, frames)
+    assert quality.schema.equals(QUALITY_SCHEMA)
+    q = quality.to_pandas().set_index("agent")
+    assert list(q.index) == [0, 1, 2]
+    assert (q.frames == 60).all()
+    assert q.found.tolist() == [1.0, 1.0, 1.0]
+    assert q.loc[0, "merged"] > 0  # they pass each other touching
+    assert q.loc[0, "untracked_motion"] == 0 and q.loc[0, "ghost_like"] == 0
+    assert "warning" not in manifest["info"]
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    status = [u for u in Runner(load_project(project)).status_table() if u.stage == "segment"]
+    assert status[0].label == "fresh"
+
+
+@pytest.mark.parametrize("rest", [(0, 60), (30, 90)])
+def test_animals_resting_in_the_background_are_warned_about(tmp_path, caplog, rest):
+    # The animals rest for two thirds of the video, at its start or its end: they are in
+    # most background samples, so the median holds them. Only their rocking tips differ
+    # from it while they rest, and the floor they uncover is taken for them.
+    frames, _ = resting_world(rest=rest)
+    with caplog.at_level(logging.WARNING):
+        project, manifest, quality = _segment(tmp_path, frames)
+    q = quality.to_pandas().set_index("agent")
+    assert q.loc[1:, "area_drift"].min() > 2
+    warning = manifest["info"]["warning"]
+    assert warning.startswith("video v: masks look wrong: ")
+    assert "animal 1's mask size changes" in warning and "\n" not in warning
+    assert "where no animal is tracked" in warning
+    assert [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING] == [warning]
+    status = [u for u in Runner(load_project(project)).status_table() if u.stage == "segment"]
+    assert status[0].state == "fresh"
+    assert status[0].label == f"fresh WARNING: {warning}"
+
+
+def _tracks(cx1: np.ndarray, cx2: np.ndarray) -> pa.Table:
+    """A tracks table of two agents walking along rows 40 and 90 (NaN: absent)."""
+    rows = []
+    for t in range(len(cx1)):
+        for agent, x, y in ((1, cx1[t], 40.0), (2, cx2[t], 90.0)):
+            absent = not np.isfinite(x)
+            rows.append(
+                {
+                    "video_id": "v",
+                    "frame": t,
+                    "agent": agent,
+                    "area": 0 if absent else 400,
+                    "x0": -1,
+                    "y0": -1,
+                    "x1": -1,
+                    "y1": -1,
+                    "cx": x,
+                    "cy": math.nan if absent else y,
+                    "angle": 0.0,
+                    "major": 30.0,
+                    "minor": 15.0,
+                    "heading": 0.0,
+                    "score": 1.0,
+                    "flags": ABSENT if absent else 0,
+                }
+            )
+    return pa.Table.from_pylist(rows, schema=TRACKS_SCHEMA)
+
+
+def test_a_detection_that_sits_still_while_something_moves_elsewhere_is_a_ghost():
+    n = 300  # 10 s at 30 fps
+    walk = 20 + 0.8 * np.arange(n)
+    still = np.full(n, 60.0)
+    moving_elsewhere = np.full(n, 400.0)  # an animal's area changes where no agent is
+    ghost = quality_table("v", _tracks(still, walk), 2, 30.0, 400.0, moving_elsewhere)
+    q = ghost.to_pandas().set_index("agent")
+    assert q.loc[1, "ghost_like"] > 0.95 and q.loc[2, "ghost_like"] == 0
+    assert q.loc[1, "still_s"] == pytest.approx(10.0)
+    assert q.loc[0, "untracked_motion"] == 1.0
+    warning = quality_warning("v", ghost)
+    assert "animal 1 sits motionless in" in warning and "ghost" in warning
+    assert "animal 2" not in warning
+    # An animal resting while the other walks (tracked): nothing moves where no agent is.
+    resting = quality_table("v", _tracks(still, walk), 2, 30.0, 400.0, np.zeros(n))
+    assert resting.to_pandas().ghost_like.max() == 0
+    assert quality_warning("v", resting) is None
+    # Missing in 10% of frames
+    gone = walk.copy()
+    gone[100:130] = np.nan
+    q = quality_table("v", _tracks(gone, walk), 2, 30.0, 400.0, np.zeros(n))
+    assert q.to_pandas().found.tolist() == pytest.approx([0.9, 0.9, 1.0])
+    assert quality_warning("v", q) == (
+        "video v: masks look wrong: animal 1 was not found in 10% of frames (animals that "
+        "rest may be part of the background: check the masks, or set stages.segment options)"
+    )
+    with pytest.raises(ValueError, match="v: 10 frame-change values for 300 frames"):
+        quality_table("v", _tracks(gone, walk), 2, 30.0, 400.0, np.zeros(10))
