@@ -177,3 +177,14 @@ def labels_per_frame(bouts: Sequence[Bout], n_frames: int) -> np.ndarray:
     for b in bouts:
         out[b.start : b.stop] = b.label
     return out
+
+
+def bouts_from_labels(labels: np.ndarray) -> list[Bout]:
+    """The bouts of a per-frame label array (runs of equal labels), in order."""
+    bouts: list[Bout] = []
+    start = 0
+    for t in range(1, len(labels) + 1):
+        if t == len(labels) or labels[t] != labels[start]:
+            bouts.append(Bout(str(labels[start]), start, t))
+            start = t
+    return bouts

@@ -14,6 +14,7 @@ MAX_SIZE = 4096
 APPEARANCES = ("same", "different")
 BODIES = ("mouse", "fly")
 FRAME_FORMATS = ("mp4", "png")
+REST_PARTS = ("start", "middle", "end")
 
 
 class SynthConfigError(BkindError):
@@ -77,6 +78,14 @@ class SynthConfig:
         crowds so the arena keeps room to move.
     noise
         Standard deviation of the sensor noise in grey levels (0..255 scale).
+    rest
+        Thirds of each video (``start``, ``middle``, ``end``) in which every animal rests,
+        perfectly still (only sensor noise and lighting change), as resting flies or
+        sleeping mice do; the rest of the motion is delayed, not cut. Empty: no such bouts
+        (the default, which leaves the output of every seed as it was).
+    huddle_s
+        Seconds of a huddle in the middle of each video's motion (between its rests): every animal walks to one spot and
+        stays there, pressed against the others, nearly still (labelled ``other``). 0: none.
     """
 
     agents: int = 2
@@ -94,6 +103,8 @@ class SynthConfig:
     test_videos: int = 1
     body_length: float | None = None
     noise: float = 4.0
+    rest: tuple[str, ...] = ()
+    huddle_s: float = 0.0
 
     def __post_init__(self) -> None:
         _int("agents", self.agents, 1, MAX_AGENTS)
@@ -137,6 +148,26 @@ class SynthConfig:
             or not 0.0 <= self.noise <= 50.0
         ):
             raise SynthConfigError(f"SynthConfig.noise: must be in 0..50, got {self.noise!r}")
+        if not isinstance(self.rest, tuple | list) or isinstance(self.rest, str):
+            raise SynthConfigError(
+                f"SynthConfig.rest: expected a list of {', '.join(REST_PARTS)}, got {self.rest!r}"
+            )
+        object.__setattr__(self, "rest", tuple(self.rest))
+        for part in self.rest:
+            _choice("rest", part, REST_PARTS)
+        if len(set(self.rest)) != len(self.rest):
+            raise SynthConfigError(f"SynthConfig.rest: a part is named twice in {self.rest!r}")
+        if (
+            not isinstance(self.huddle_s, int | float)
+            or isinstance(self.huddle_s, bool)
+            or not 0.0 <= self.huddle_s <= self.frames / self.fps
+        ):
+            raise SynthConfigError(
+                f"SynthConfig.huddle_s: must be in 0..{self.frames / self.fps:g} (the video's "
+                f"length in seconds), got {self.huddle_s!r}"
+            )
+        if self.huddle_s > 0 and self.agents < 2:
+            raise SynthConfigError("SynthConfig.huddle_s: a huddle needs at least 2 agents")
 
     @property
     def body_length_px(self) -> float:
@@ -157,5 +188,14 @@ class SynthConfig:
         return "test" if index >= self.videos - self.test_videos else "train"
 
     def to_dict(self) -> dict[str, Any]:
-        """The settings as a plain dict (for provenance files)."""
-        return asdict(self)
+        """The settings as a plain dict (for provenance files).
+
+        The opt-in behaviours (``rest``, ``huddle_s``) appear only when used, so the
+        provenance of a dataset made without them stays byte for byte what it was.
+        """
+        out = asdict(self)
+        out["rest"] = list(self.rest)
+        for name in ("rest", "huddle_s"):
+            if not out[name]:
+                del out[name]
+        return out

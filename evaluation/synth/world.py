@@ -24,6 +24,12 @@ attack                    actor lunges at random points of the partner's body wi
 mount                     actor climbs onto the partner's back, aligned with it,
                           with thrusting; partner walks slowly underneath
 ========================  =========================================================
+
+Two opt-in behaviours (:class:`evaluation.synth.config.SynthConfig` ``huddle_s`` and
+``rest``) make footage a background model finds hard: a *huddle*, in which every animal walks
+to one spot and stays pressed against the others (labelled ``other``), and *resting* thirds of
+the video, in which every animal holds its pose exactly while the motion that would have come
+next is delayed until the rest ends.
 """
 
 from __future__ import annotations
@@ -34,14 +40,20 @@ from typing import NamedTuple
 
 import numpy as np
 
-from evaluation.synth.behaviour import OTHER, Bout, labels_per_frame, plan_schedule
+from evaluation.synth.behaviour import (
+    OTHER,
+    Bout,
+    bouts_from_labels,
+    labels_per_frame,
+    plan_schedule,
+)
 from evaluation.synth.bodies import POSE_FIELDS, Body, F, coats, make_body
 from evaluation.synth.config import SynthConfig
 from evaluation.synth.render import Camera, make_background, wall_width
 
 MODES = (
     "explore", "rest", "groom", "sniff", "approach", "investigate", "idle",
-    "chase", "flee", "attack", "defend", "mount", "mounted", "leave",
+    "chase", "flee", "attack", "defend", "mount", "mounted", "leave", "huddle",
 )  # fmt: skip
 M = {name: i for i, name in enumerate(MODES)}
 
@@ -144,6 +156,11 @@ class World:
     draw_order : ndarray, shape (n_frames, agents), int16
         Agent indices (0-based) from bottom to top.
     keypoints : ndarray, shape (n_frames, agents, K, 2), float32
+    resting : ndarray, shape (n_frames,), bool
+        Frames of a ``rest`` third (every agent holds its pose).
+    huddle : tuple of int or None
+        ``(start, stop)`` frames of the huddle (``huddle_s``) in the simulation's time,
+        before the rests delay it (:attr:`modes` says where it is in the video).
     """
 
     def __init__(self, cfg: SynthConfig, video_index: int = 0):
@@ -160,11 +177,59 @@ class World:
             cfg.frames, self.fps, self._rng(_SCHEDULE), cfg.agents
         )
         self.labels = labels_per_frame(self.schedule, cfg.frames)
+        self.huddle: tuple[int, int] | None = None
+        if cfg.huddle_s > 0:
+            length = round(cfg.huddle_s * self.fps)
+            # in the middle of the motion that is shown: rests delay it (see _rest)
+            shown = cfg.frames - len(cfg.rest) * (cfg.frames // 3)
+            start = max(0, (shown - length) // 2)
+            self.huddle = (start, min(cfg.frames, start + length))
+            self.labels[start : self.huddle[1]] = OTHER  # no pair behaviour in a huddle
+            self.schedule = bouts_from_labels(self.labels)
         self.walls = not cfg.leave_fov
         self.poses, self.modes, self.draw_order = _Simulation(self).run()
+        self.resting = np.zeros(cfg.frames, bool)
+        if cfg.rest:
+            self._rest(cfg.rest)
         self.keypoints = self.body.keypoints_xy(self.poses).astype(np.float32)
         self._background: np.ndarray | None = None
         self._camera: Camera | None = None
+
+    def _rest(self, parts: tuple[str, ...]) -> None:
+        """Hold every agent still in the ``parts`` thirds; the motion after each resumes late.
+
+        A rest starts in an ``other`` frame (moved back from the third's start when needed,
+        and an ``end`` rest then lasts to the end), so a held pose is never labelled with a
+        pair behaviour it is not doing.
+        """
+        n = self.n_frames
+        third = n // 3
+        wanted = {"start": (0, third), "middle": (third, third), "end": (n - third, n)}
+        src = np.empty(n, np.int64)
+        held = np.zeros(n, bool)
+        t = sim = 0
+        for part in sorted(parts, key=lambda p: wanted[p][0]):
+            start, length = wanted[part]
+            if start < t:
+                continue  # an earlier rest already reaches into this third
+            while start > t and self.labels[sim + start - t] != OTHER:
+                start -= 1  # the held pose must be an ``other`` one
+            if part == "end":
+                length = n - start
+            src[t:start] = np.arange(sim, sim + start - t)
+            sim += start - t
+            stop = min(n, start + length)
+            src[start:stop], held[start:stop] = sim, True
+            t = stop
+        src[t:] = np.arange(sim, sim + n - t)
+        self.poses = self.poses[src]
+        self.draw_order = self.draw_order[src]
+        self.modes = self.modes[src]
+        self.modes[held] = M["rest"]
+        self.labels = self.labels[src]
+        self.labels[held] = OTHER
+        self.schedule = bouts_from_labels(self.labels)
+        self.resting = held
 
     def _rng(self, stream: int, *more: int) -> np.random.Generator:
         return np.random.default_rng([self.cfg.seed, self.video_index, stream, *more])
@@ -235,6 +300,7 @@ class _Simulation:
         for k, b in enumerate(world.schedule):
             self.bout_at[b.start : b.stop] = k
         self.leaves = self._plan_leaves() if world.cfg.leave_fov else []
+        self.huddle_spot = np.zeros(2)
 
     # -- planning helpers
 
@@ -329,6 +395,13 @@ class _Simulation:
         k = self.bout_at[t]
         bout = w.schedule[k]
         nxt = w.schedule[k + 1] if k + 1 < len(w.schedule) else None
+        if w.huddle is not None and w.huddle[0] <= t < w.huddle[1]:
+            if t == w.huddle[0]:  # where the animals are, on average (inside the arena)
+                seen = [p[:2] for p in pose if self._in_view(p)] or [pose[0, :2]]
+                self.huddle_spot = np.clip(np.mean(seen, axis=0), self.inner[:2], self.inner[2:])
+            for mind in self.minds:
+                mind.sub_until = t  # pick a new sub-mode once the huddle is over
+            return ["huddle"] * self.n
         out = []
         for i in range(self.n):
             mind = self.minds[i]
@@ -549,6 +622,9 @@ class _Simulation:
             elif m == "mounted":
                 tgt[i] = self._point(p, 1.5, 0.0)
                 v_des[i], om_noise[i] = 0.15 * L, 0.2
+            elif m == "huddle":  # press towards the spot; the collisions keep them side by side
+                tgt[i], v_des[i], om_noise[i] = self.huddle_spot, 0.8 * L, 0.1
+                yaw_tgt[i] = 0.1 * math.sin(2 * math.pi * 0.3 * time_s + i)
         self._integrate(pose, tgt, face, v_des, arrive, om_noise, om_max, acc, slow_turns, lock)
         self._collide(pose, mode)
         self._bound(pose, mode)
@@ -615,7 +691,7 @@ class _Simulation:
                 clear[k] = 0.0
             elif pair == {ACTOR, PARTNER} and "attack" in (mi, mj):
                 clear[k] = _CLEAR_ATTACK
-            elif mi in ("sniff", "investigate", "approach") or mj in (
+            elif mi in ("sniff", "investigate", "approach", "huddle") or mj in (
                 "sniff",
                 "investigate",
                 "approach",

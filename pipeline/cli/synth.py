@@ -74,6 +74,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--noise", type=float, default=4.0, help="sensor noise std in grey levels (default 4)"
     )
+    parser.add_argument(
+        "--rest",
+        type=lambda text: tuple(p.strip() for p in text.split(",") if p.strip()),
+        default=(),
+        metavar="PARTS",
+        help="thirds of each video in which every animal rests still: start, middle, end, "
+        "comma-separated (default none)",
+    )
+    parser.add_argument(
+        "--huddle",
+        dest="huddle_s",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="seconds of a huddle (all animals pressed together) mid-video (default 0: none)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -98,6 +114,8 @@ def run(args: argparse.Namespace) -> int:
             leave_fov=args.leave_fov,
             frame_format=args.frame_format,
             noise=args.noise,
+            rest=args.rest,
+            huddle_s=args.huddle_s,
         )
     except SynthConfigError as exc:
         logging.getLogger("bkind").error("%s", exc)
