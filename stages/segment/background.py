@@ -2,7 +2,9 @@
 
 The model is fitted once per video from frames sampled across it (:func:`fit_background`):
 the per-pixel median is the background (animals move, so each pixel shows the arena in most
-samples), the polarity is the sign of difference with the stronger tail (``both`` signs only
+samples) except where an animal rested in most samples: there the floor it hid is taken
+from the samples at the bright (or dark) end, the ones taken before it came or after it
+left; the polarity is the sign of difference with the stronger tail (``both`` signs only
 when asked for), the threshold is
 Otsu's on the sampled differences (never below a noise floor), and the typical area of one
 animal is the median blob area in samples that show the expected number of separate blobs.
@@ -414,13 +416,26 @@ def _roi_image(height: int, width: int, roi: list[int] | None, roi_mask: Path | 
 
 
 def _auto_polarity(samples: np.ndarray, background: np.ndarray) -> str:
-    sub = samples[:, ::2, ::2].astype(np.int16) - background[::2, ::2].astype(np.int16)
-    # The animals are the strong tail of the difference; noise is symmetric. ``both`` is never
-    # guessed: parts of the other sign (dark ears, light wings) are common on one animal,
-    # and no rule tried told them from animals of the other kind (notes on issue 4).
-    pos = float(np.percentile(np.maximum(sub, 0), 99.9))
-    neg = float(np.percentile(np.maximum(-sub, 0), 99.9))
-    return "light-on-dark" if pos >= neg else "dark-on-light"
+    """The sign of the animals' contrast: the one that more pixels show in some sample.
+
+    An animal passing over a pixel makes one sample of it far darker (or lighter) than the
+    median; counting pixels, not difference values, keeps an animal that rested in most
+    samples from deciding it: there the median is the animal, and the floor revealed once it
+    leaves differs with the other sign, but only over the resting spot, while the animals'
+    walks cover far more pixels. Pixels count when the sample furthest from the median is
+    beyond 6 noise standard deviations.
+    """
+    sub = samples[:, ::2, ::2]
+    med = background[::2, ::2].astype(np.int16)
+    darker = med - sub.min(axis=0)
+    lighter = sub.max(axis=0) - med
+    noise = _robust_sd(sub[: min(len(sub), 8)].astype(np.int16) - med)
+    level = max(6.0 * noise, 8.0)
+    # ``both`` is never guessed: parts of the other sign (dark ears, light wings) are common on
+    # one animal, and no rule tried told them from animals of the other kind (notes on issue 4).
+    dark = int(np.count_nonzero(darker > level))
+    light = int(np.count_nonzero(lighter > level))
+    return "light-on-dark" if light > dark else "dark-on-light"
 
 
 def fit_background(
@@ -445,7 +460,8 @@ def fit_background(
     """Fit a :class:`BackgroundModel` from frames sampled across the video at ``path``.
 
     Steps: per-pixel median of the samples; polarity from the stronger difference tail;
-    a first threshold; the median again, leaving out each sample's foreground (so an animal
+    where an animal rested in most samples, the floor seen in the others (:func:`_floor`,
+    one polarity only); a first threshold; the median again, leaving out each sample's foreground (so an animal
     that rests for a while leaves no ghost in the background); noise level and Otsu
     threshold from the cleaned differences; the typical single-animal area.
 
@@ -474,6 +490,8 @@ def fit_background(
     bg = _median(samples)
     if polarity == "auto":
         polarity = _auto_polarity(samples, bg)
+    if polarity != "both":
+        bg = _floor(path, samples, bg, polarity)
     roi_img = _roi_image(height, width, roi, roi_mask)
 
     def model_for(background: np.ndarray, t: float, low: float | None) -> BackgroundModel:
@@ -539,9 +557,7 @@ def _noise(samples: np.ndarray, model: BackgroundModel) -> float:
     """Robust standard deviation of frame minus background (MAD), over a pixel subsample."""
     sub = samples[:, ::3, ::3].astype(np.float32)
     bg = model.background[::3, ::3].astype(np.float32)
-    res = np.stack([s - model.gain(samples[i]) * bg for i, s in enumerate(sub)])
-    med = np.median(res)
-    return float(1.4826 * np.median(np.abs(res - med)))
+    return _robust_sd(np.stack([s - model.gain(samples[i]) * bg for i, s in enumerate(sub)]))
 
 
 def _order_stats(stack: np.ndarray, ks: list, chunk: int = 1 << 14) -> list[np.ndarray]:
@@ -577,6 +593,75 @@ def _median(samples: np.ndarray) -> np.ndarray:
     n = samples.shape[0]
     lo, hi = _order_stats(samples, [(n - 1) // 2, n // 2])
     return ((lo.astype(np.uint16) + hi) >> 1).astype(np.uint8)
+
+
+_FLOOR_RANK = 2
+"""The floor is looked for from the third brightest (``dark-on-light``) or third darkest
+(``light-on-dark``) sample of a pixel: a light part of a passing animal (a wing) rarely
+covers the same pixel in three samples."""
+
+_FLOOR_MORE = 4
+"""Where an animal rested, the floor is re-estimated from this many times the samples: the
+floor under it shows only in the frames before it came and after it left, which may be few."""
+
+
+_FLOOR_REACH = 8
+"""Pixels this close to where the samples show a resting animal are checked with more samples."""
+
+
+def _floor(path, samples: np.ndarray, bg: np.ndarray, polarity: str) -> np.ndarray:
+    """The arena floor where the median holds an animal that rested in most samples.
+
+    Animals only darken (``dark-on-light``) or lighten (``light-on-dark``) the floor, so the
+    floor is at the bright (dark) end of a pixel's samples: the *edge*, the third brightest
+    (darkest) sample. Where the edge is brighter (darker) than the median by more than the
+    noise allows, the median is an animal's. There (and within :data:`_FLOOR_REACH` px, where
+    the floor was seen too rarely among the first samples to show),
+    with :data:`_FLOOR_MORE` times the samples read from ``path``, the background becomes
+    the median of the samples near the edge (within that tolerance): the floor, seen in the
+    frames before the animal came or after it left. Elsewhere the median is kept.
+    """
+    k = samples.shape[0]
+    sign = 1 if polarity == "dark-on-light" else -1
+    noise = _robust_sd(samples[:, ::3, ::3].astype(np.int16) - bg[::3, ::3].astype(np.int16))
+    tol = max(6.0 * noise, 6.0)
+
+    def edge_of(stack: np.ndarray) -> np.ndarray:
+        n = stack.shape[0]
+        rank = min(_FLOOR_RANK, (n - 1) // 2)
+        (edge,) = _order_stats(stack, [n - 1 - rank if sign > 0 else rank])
+        return edge
+
+    hidden = sign * (edge_of(samples).astype(np.int16) - bg.astype(np.int16)) > tol
+    if not hidden.any():
+        return bg
+    region = cv2.dilate(hidden.view(np.uint8), _disk(_FLOOR_REACH)) > 0
+    ys, xs = np.nonzero(region)
+    more = sample_frames(path, _FLOOR_MORE * k, gray=True)
+    vals = more[:, ys, xs]
+    edge = edge_of(vals)
+    floor = sign * (edge.astype(np.int16) - bg[ys, xs].astype(np.int16)) > tol
+    near = sign * (vals.astype(np.int16) - edge.astype(np.int16)) >= -tol
+    counts = near.sum(axis=0)
+    # The floor samples first: far (animal) samples sort after them as 255.
+    lo, hi = _order_stats(np.where(near, vals, 255), [(counts - 1) // 2, counts // 2])
+    out = bg.copy()
+    out[ys[floor], xs[floor]] = ((lo.astype(np.uint16) + hi) >> 1)[floor]
+    log.info(
+        "%s: the background median holds a resting animal over %d px; took the floor there "
+        "from %d frames (%d px)",
+        path,
+        int(hidden.sum()),
+        more.shape[0],
+        int(floor.sum()),
+    )
+    return out
+
+
+def _robust_sd(residual: np.ndarray) -> float:
+    """1.4826 x the median absolute deviation of ``residual`` from its median."""
+    med = np.median(residual)
+    return float(1.4826 * np.median(np.abs(residual - med)))
 
 
 def _deghost(samples: np.ndarray, bg: np.ndarray, model: BackgroundModel, t: float) -> np.ndarray:

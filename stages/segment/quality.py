@@ -29,6 +29,11 @@ GHOST_SHARE = 0.05
 """Warn when an agent is ghost-like (see :data:`QUALITY_SCHEMA`) in more than this share."""
 UNTRACKED_SHARE = 0.05
 """Warn when something animal-sized changes where no agent is in more than this share."""
+MERGED_SHARE = 0.95
+"""Warn when agents share one foreground blob in more than this share of frames: animals that
+rest in contact do for long stretches (85% of the frames of a synthetic clip whose mice rest
+touching for two thirds of it), but hardly ever in all of a video, as when one animal is
+part of the background and the other is split in two (100%)."""
 AREA_DRIFT = 2.0
 """Warn when an agent's median mask area changes more than this factor across the video."""
 STILL_RUN_S = 2.0
@@ -259,6 +264,11 @@ def quality_warning(video_id: str, quality: pa.Table) -> str | None:
             f"something animal-sized moves where no animal is tracked in "
             f"{_percent(video['untracked_motion'])} of frames"
         )
+    if video["merged"] > MERGED_SHARE:
+        problems.append(
+            f"the animals share one blob in {_percent(video['merged'])} of frames - one may be "
+            "part of the background and another split in two, or they huddle"
+        )
     for r in rows[1:]:
         if r["area_drift"] > AREA_DRIFT:
             problems.append(f"animal {r['agent']}'s mask size changes {r['area_drift']:.1f}-fold")
@@ -267,6 +277,6 @@ def quality_warning(video_id: str, quality: pa.Table) -> str | None:
     return (
         f"video {video_id}: masks look wrong: "
         + "; ".join(problems)
-        + " (animals that rest may be part of the background: check the masks, or set "
-        "stages.segment options)"
+        + f". Check segment/{video_id}.quality.parquet and the masks; animals that rest "
+        "can be part of the background"
     )

@@ -11,7 +11,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from evaluation.identity import mask_metrics
 from pipeline.config import load_project
+from pipeline.masks import masks_table
 from pipeline.runner import Runner
 from stages.segment import ABSENT, QUALITY_SCHEMA, TRACKS_SCHEMA
 from stages.segment.quality import quality_table, quality_warning
@@ -19,28 +21,29 @@ from tests.stages.test_segment import H, W, ellipse_world, run_segment, write_fr
 
 
 def resting_world(
-    n_frames: int = 90, rest: tuple[int, int] = (0, 60), seed: int = 1
+    n_frames: int = 90, rest: dict[int, tuple[int, int]] | None = None, seed: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Frames and label maps of two ellipses that rest side by side during ``rest`` frames.
+    """Frames and label maps of two ellipses; agent ``k`` rests during frames ``rest[k]``.
 
-    Outside the rest bout they walk: away from the resting spot after it, towards it before.
+    Outside its rest bout an agent walks: towards its resting spot before it, away after it
+    (1.5 px per frame). Default: both rest for the first two thirds.
     """
+    rest = rest or {1: (0, 60), 2: (0, 60)}
     rng = np.random.default_rng(seed)
     tex = cv2.GaussianBlur(rng.normal(0, 1, (H, W)).astype(np.float32), (0, 0), 3)
     base = np.clip(160 + 40 * tex, 0, 255)
     frames = np.zeros((n_frames, H, W, 3), np.uint8)
     labels = np.zeros((n_frames, H, W), np.uint8)
-    r0, r1 = rest
     spots = [(40.0, 40.0), (40.0, 90.0)]
     for t in range(n_frames):
-        # distance walked from the resting spot (0 while resting), 1.5 px per frame
-        d = 1.5 * (t - r1 + 1 if t >= r1 else (r0 - t if t < r0 else 0))
         img = base.copy()
         lab = np.zeros((H, W), np.uint8)
         for k, (x, y) in enumerate(spots, start=1):
+            r0, r1 = rest.get(k, (0, 0))
+            d = 1.5 * (t - r1 + 1 if t >= r1 else (r0 - t if t < r0 else 0))
             m = np.zeros((H, W), np.uint8)
             cx = min(x + d, W - 22)
-            cv2.ellipse(m, (round(cx), round(y)), (18, 8), 3 * math.sin(t / 7), 0, 360, 1, -1)
+            cv2.ellipse(m, (round(cx), round(y)), (18, 8), 0, 0, 360, 1, -1)
             inside = (m > 0) & (lab == 0)
             lab[inside] = k
             img[inside] = 70
@@ -74,24 +77,40 @@ def test_a_normal_video_gives_a_quality_summary_and_no_warning(tmp_path, caplog)
     assert status[0].label == "fresh"
 
 
-@pytest.mark.parametrize("rest", [(0, 60), (30, 90)])
-def test_animals_resting_in_the_background_are_warned_about(tmp_path, caplog, rest):
-    # The animals rest for two thirds of the video, at its start or its end: they are in
-    # most background samples, so the median holds them. Only their rocking tips differ
-    # from it while they rest, and the floor they uncover is taken for them.
-    frames, _ = resting_world(rest=rest)
+def test_an_animal_resting_in_the_background_is_warned_about(tmp_path, caplog):
+    # Animal 2 sleeps through the whole video: every background sample shows it at its spot,
+    # so it is part of the background and never found, while animal 1 walks.
+    frames, _ = resting_world(rest={2: (0, 90)})
     with caplog.at_level(logging.WARNING):
         project, manifest, quality = _segment(tmp_path, frames)
-    q = quality.to_pandas().set_index("agent")
-    assert q.loc[1:, "area_drift"].min() > 2
+    # The segmenter, told of two animals, splits the walking one in two.
+    assert quality.to_pandas().merged.tolist() == [1.0, 1.0, 1.0]
     warning = manifest["info"]["warning"]
-    assert warning.startswith("video v: masks look wrong: ")
-    assert "animal 1's mask size changes" in warning and "\n" not in warning
-    assert "where no animal is tracked" in warning
-    assert [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING] == [warning]
+    assert warning == (
+        "video v: masks look wrong: the animals share one blob in 100% of frames - one may be "
+        "part of the background and another split in two, or they huddle. Check "
+        "segment/v.quality.parquet and the masks; animals that rest can be part of the "
+        "background"
+    )
+    logged = [r.getMessage() for r in caplog.records if r.name == "stages.segment.run"]
+    assert logged == [warning]
     status = [u for u in Runner(load_project(project)).status_table() if u.stage == "segment"]
     assert status[0].state == "fresh"
     assert status[0].label == f"fresh WARNING: {warning}"
+
+
+@pytest.mark.parametrize("rest", [(0, 60), (30, 90)])
+def test_animals_resting_for_two_thirds_are_found_without_a_warning(tmp_path, rest):
+    # They rest at the start or at the end, in most background samples: the background
+    # takes the floor under them from the other samples (stages.segment.background._floor).
+    frames, labels = resting_world(rest={1: rest, 2: rest})
+    _, manifest, quality = _segment(tmp_path, frames)
+    gt = tmp_path / "gt.parquet"
+    pq.write_table(masks_table("v", list(range(len(labels))), list(labels)), gt)
+    m = mask_metrics(tmp_path / "work" / "segment" / "v.masks.parquet", gt, 2)
+    assert min(m.iou.values()) >= 0.9 and m.idf1 >= 0.99, m
+    assert quality.to_pandas().found.min() == 1.0
+    assert "warning" not in manifest["info"], manifest["info"]["warning"]
 
 
 def _tracks(cx1: np.ndarray, cx2: np.ndarray) -> pa.Table:
@@ -146,8 +165,9 @@ def test_a_detection_that_sits_still_while_something_moves_elsewhere_is_a_ghost(
     q = quality_table("v", _tracks(gone, walk), 2, 30.0, 400.0, np.zeros(n))
     assert q.to_pandas().found.tolist() == pytest.approx([0.9, 0.9, 1.0])
     assert quality_warning("v", q) == (
-        "video v: masks look wrong: animal 1 was not found in 10% of frames (animals that "
-        "rest may be part of the background: check the masks, or set stages.segment options)"
+        "video v: masks look wrong: animal 1 was not found in 10% of frames. Check "
+        "segment/v.quality.parquet and the masks; animals that rest can be part of the "
+        "background"
     )
     with pytest.raises(ValueError, match="v: 10 frame-change values for 300 frames"):
         quality_table("v", _tracks(gone, walk), 2, 30.0, 400.0, np.zeros(10))
