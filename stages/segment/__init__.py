@@ -111,7 +111,7 @@ QUALITY_SCHEMA = pa.schema(
         ("relinked", pa.float32()),
         ("still_s", pa.float32()),
         ("ghost_like", pa.float32()),
-        ("untracked_motion", pa.float32()),
+        ("untracked", pa.float32()),
         ("area_drift", pa.float32()),
     ]
 )
@@ -120,13 +120,13 @@ QUALITY_SCHEMA = pa.schema(
 Shares are fractions of the video's frames. Agent rows: ``found`` (the agent has a mask),
 ``merged``, ``uncertain``, ``relinked`` (its flags), ``still_s`` (its longest motionless run, in
 seconds), ``ghost_like`` (frames inside motionless runs of at least :data:`stages.segment.quality.STILL_RUN_S` seconds
-in which something animal-sized changed where no agent was), ``area_drift`` (largest over
+in which animal-sized foreground was seen where no agent was tracked), ``area_drift`` (largest over
 smallest median mask area of the video's tenths, at least 1 s each, in frames where the agent
 is not merged with another; 1 = steady). ``agent = 0`` is the video:
 ``found`` is the share of frames with *every* agent found, ``merged`` / ``uncertain`` /
 ``relinked`` the share of frames where any agent has the flag, ``still_s``, ``ghost_like`` and
-``area_drift`` the worst agent's, and ``untracked_motion`` the share of frames in which
-something animal-sized changed where no agent was (NaN on agent rows, and for imported masks,
+``area_drift`` the worst agent's, and ``untracked`` the share of frames in which
+animal-sized foreground was seen where no agent was tracked (NaN on agent rows, and for imported masks,
 which are measured without the video).
 """
 

@@ -4,31 +4,31 @@ A green run can still track the wrong things: animals that rest long enough to b
 background are not found, and the spot where an animal rested can be tracked as an animal
 (a *ghost*) while the animal walks elsewhere. This module measures, per agent slot, how often
 the agent was found, merged, uncertain or relinked, how long it stayed motionless, and how
-often it stayed motionless while something animal-sized changed where no agent was (what a
-ghost does: the real animal moves, untracked), plus the drift of its mask area; and it words
-the results a biologist can act on (:func:`quality_warning`).
+often it stayed motionless while animal-sized foreground was seen where no agent was tracked
+(what a ghost does: the real animal moves on, untracked), plus the drift of its mask area;
+and it words the results a biologist can act on (:func:`quality_warning`).
 
-The "change where no agent is" signal is measured during segmentation by
-:class:`ChangeMeter` (frame differences on a coarse grid, outside every agent's box).
+The untracked foreground is measured during segmentation (:func:`untracked_area`), from the
+blobs the detector found anyway.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 
-import cv2
 import numpy as np
 import pyarrow as pa
 
 from stages.segment import ABSENT, MERGED, QUALITY_SCHEMA, RELINKED, UNCERTAIN
+from stages.segment.background import Blob
+from stages.segment.tracking import overlap
 
 MISSING_SHARE = 0.05
 """Warn when an agent is missing in more than this share of frames."""
 GHOST_SHARE = 0.05
 """Warn when an agent is ghost-like (see :data:`QUALITY_SCHEMA`) in more than this share."""
 UNTRACKED_SHARE = 0.05
-"""Warn when something animal-sized changes where no agent is in more than this share."""
+"""Warn when animal-sized foreground is seen where no agent is in more than this share."""
 MERGED_SHARE = 0.95
 """Warn when agents share one foreground blob in more than this share of frames: animals that
 rest in contact do for long stretches (85% of the frames of a synthetic clip whose mice rest
@@ -41,9 +41,9 @@ STILL_RUN_S = 2.0
 STILL_LENGTHS = 0.05
 """Motionless: the centroid moved less than this many animal lengths over :data:`LAG_S`."""
 LAG_S = 0.5
-"""Time step (seconds) over which motion and frame change are measured."""
-CHANGE_AREA = 0.5
-"""A frame changes where no agent is when at least this share of an animal's area changed."""
+"""Time step (seconds) over which motion is measured."""
+UNTRACKED_AREA = 0.5
+"""Untracked foreground counts in a frame when it covers at least this share of an animal."""
 
 
 def lag_frames(fps: float) -> int:
@@ -51,56 +51,21 @@ def lag_frames(fps: float) -> int:
     return max(1, round(LAG_S * fps))
 
 
-class ChangeMeter:
-    """Area (pixels) that changed since :func:`lag_frames` frames ago where no agent is.
-
-    Frames are averaged over cells of about a quarter animal length (which divides the
-    pixel noise by the cell side, so a threshold of half the foreground threshold stays far
-    above noise) and compared with the frame ``lag`` frames before; cells inside any agent's
-    box, now or then, widened by one cell, are left out.
+def untracked_area(blobs: list[Blob], placed: list[tuple[int, int, int, np.ndarray]]) -> int:
+    """Pixels of the foreground blobs that share no pixel with any placed agent mask.
 
     Parameters
     ----------
-    height, width
-        Frame size.
-    animal_area
-        Area of one animal (pixels).
-    threshold
-        The background model's foreground threshold (grey levels).
-    lag
-        Frames between the compared frames.
+    blobs
+        The frame's foreground blobs.
+    placed
+        The agents' masks as ``(slot, x0, y0, mask)``.
     """
-
-    def __init__(self, height: int, width: int, animal_area: float, threshold: float, lag: int):
-        self.cell = max(3, round(math.sqrt(max(animal_area, 1.0)) / 4))
-        self.shape = (max(1, width // self.cell), max(1, height // self.cell))  # cv2: (w, h)
-        self.sx, self.sy = width / self.shape[0], height / self.shape[1]
-        self.level = max(0.5 * threshold, 1.0)
-        self.lag = lag
-        self._past: deque = deque(maxlen=lag)
-
-    def update(self, gray: np.ndarray, boxes: list[tuple[int, int, int, int]]) -> float:
-        """Add a frame and its agents' boxes ``(x0, y0, x1, y1)``; return the changed area."""
-        small = cv2.resize(gray, self.shape, interpolation=cv2.INTER_AREA)
-        cells = [self._cells(b) for b in boxes]
-        changed = 0.0
-        if len(self._past) == self.lag:
-            old, old_cells = self._past[0]
-            diff = cv2.absdiff(small, old) > self.level
-            for x0, y0, x1, y1 in cells + old_cells:
-                diff[y0:y1, x0:x1] = False
-            changed = float(diff.sum()) * self.sx * self.sy
-        self._past.append((small, cells))
-        return changed
-
-    def _cells(self, box: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
-        x0, y0, x1, y1 = box
-        return (
-            max(0, int(x0 / self.sx) - 1),
-            max(0, int(y0 / self.sy) - 1),
-            int(math.ceil(x1 / self.sx)) + 1,
-            int(math.ceil(y1 / self.sy)) + 1,
-        )
+    return sum(
+        b.area
+        for b in blobs
+        if not any(overlap(b.x0, b.y0, b.mask, x0, y0, m) for _, x0, y0, m in placed)
+    )
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -132,7 +97,7 @@ def quality_table(
     n_agents: int,
     fps: float,
     animal_area: float | None = None,
-    elsewhere: np.ndarray | None = None,
+    untracked: np.ndarray | None = None,
 ) -> pa.Table:
     """The quality summary of one video (see :data:`QUALITY_SCHEMA`).
 
@@ -148,9 +113,9 @@ def quality_table(
         Frame rate (sets the motion time step and the run durations).
     animal_area
         Area of one animal (pixels); ``None``: the median area of the found masks.
-    elsewhere
-        Per frame, the area that changed where no agent was (:class:`ChangeMeter`);
-        ``None`` when not measured (ghost-like and untracked-motion figures are then NaN).
+    untracked
+        Per frame, the foreground area where no agent is tracked (:func:`untracked_area`);
+        ``None`` when not measured (the ghost-like and untracked figures are then NaN).
     """
     frame = tracks.column("frame").to_numpy()
     agent = tracks.column("agent").to_numpy().astype(int)
@@ -174,13 +139,13 @@ def quality_table(
     length = math.sqrt(max(animal_area, 1.0))
     lag = lag_frames(fps)
     part = max(round(fps), -(-n_frames // 10))  # tenths of the video, at least 1 s each
-    changing = None
-    if elsewhere is not None:
-        if len(elsewhere) != n_frames:
+    unseen = None
+    if untracked is not None:
+        if len(untracked) != n_frames:
             raise ValueError(
-                f"{video_id}: {len(elsewhere)} frame-change values for {n_frames} frames"
+                f"{video_id}: {len(untracked)} untracked-area values for {n_frames} frames"
             )
-        changing = np.asarray(elsewhere) >= CHANGE_AREA * animal_area
+        unseen = np.asarray(untracked) >= UNTRACKED_AREA * animal_area
     nan = float("nan")
     rows = []
     for a in range(n_agents):
@@ -191,9 +156,9 @@ def quality_table(
         # A motionless run covers the lag window that ends at its first frame, too.
         longest = max((b - s + lag for s, b in runs), default=0)
         ghost = nan
-        if changing is not None:
+        if unseen is not None:
             ghost_frames = sum(
-                int(changing[max(0, s - lag) : b].sum())
+                int(unseen[max(0, s - lag) : b].sum())
                 for s, b in runs
                 if b - s + lag >= STILL_RUN_S * fps
             )
@@ -207,7 +172,7 @@ def quality_table(
                 "relinked": float(((flags[a] & RELINKED) > 0).mean()),
                 "still_s": longest / fps,
                 "ghost_like": ghost,
-                "untracked_motion": nan,
+                "untracked": nan,
                 "area_drift": _area_drift(area[a], present[a] & ((flags[a] & MERGED) == 0), part),
             }
         )
@@ -218,8 +183,8 @@ def quality_table(
         "uncertain": float(((flags & UNCERTAIN) > 0).any(axis=0).mean()),
         "relinked": float(((flags & RELINKED) > 0).any(axis=0).mean()),
         "still_s": max(r["still_s"] for r in rows),
-        "ghost_like": nan if changing is None else max(r["ghost_like"] for r in rows),
-        "untracked_motion": nan if changing is None else float(changing.mean()),
+        "ghost_like": nan if unseen is None else max(r["ghost_like"] for r in rows),
+        "untracked": nan if unseen is None else float(unseen.mean()),
         "area_drift": max(r["area_drift"] for r in rows),
     }
     rows = [video, *rows]
@@ -255,14 +220,14 @@ def quality_warning(video_id: str, quality: pa.Table) -> str | None:
     for r in ghosts:
         problems.append(
             f"animal {r['agent']} sits motionless in {_percent(r['ghost_like'])} of frames "
-            "while something moves where no animal is tracked (it may be a ghost: the spot "
-            "where an animal rested, not an animal)"
+            "while something animal-sized is seen where no animal is tracked (it may be a "
+            "ghost: the spot where an animal rested, not an animal)"
         )
     video = rows[0]
-    if video["untracked_motion"] > UNTRACKED_SHARE and not ghosts:  # a ghost says it already
+    if video["untracked"] > UNTRACKED_SHARE and not ghosts:  # a ghost says it already
         problems.append(
-            f"something animal-sized moves where no animal is tracked in "
-            f"{_percent(video['untracked_motion'])} of frames"
+            f"something animal-sized is seen where no animal is tracked in "
+            f"{_percent(video['untracked'])} of frames"
         )
     if video["merged"] > MERGED_SHARE:
         problems.append(

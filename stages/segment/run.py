@@ -31,7 +31,7 @@ from stages.segment import RELINKED, SegmentConfig
 from stages.segment.background import SegmentError, fit_background
 from stages.segment.heading import heading_lag
 from stages.segment.measure import ABSENT_SHAPE, TrackRows, core_shape, measure
-from stages.segment.quality import ChangeMeter, lag_frames, quality_table, quality_warning
+from stages.segment.quality import quality_table, quality_warning, untracked_area
 from stages.segment.tracking import Tracker, relink
 
 log = logging.getLogger(__name__)
@@ -69,10 +69,10 @@ def run(ctx: StageContext) -> None:
         )
     tracks = info.pop("tracks")
     ctx.write_table("tracks", tracks)
-    elsewhere = info.pop("elsewhere", None)
+    untracked = info.pop("untracked", None)
     fps = info.pop("fps")
     quality = quality_table(
-        ctx.video.id, tracks, ctx.project.agents, fps, info.get("animal_area"), elsewhere
+        ctx.video.id, tracks, ctx.project.agents, fps, info.get("animal_area"), untracked
     )
     ctx.write_table("quality", quality)
     warning = quality_warning(ctx.video.id, quality)
@@ -245,10 +245,7 @@ def segment_video(
         split_thin=config.split_thin,
     )
     video_info = probe(source, fps)
-    change = ChangeMeter(
-        model.height, model.width, model.animal_area, model.threshold, lag_frames(video_info.fps)
-    )
-    elsewhere = []  # per frame: area changed where no agent is (see stages.segment.quality)
+    untracked = []  # per frame: foreground where no agent is (see stages.segment.quality)
     n_hint = video_info.n_frames if stop is None else stop
     t_fit = time.perf_counter()
     spool = _ProvisionalMasks(work_dir, video_id, model.height, model.width, n_agents)
@@ -291,8 +288,7 @@ def segment_video(
                 bright = float(gray[seg.y0 : y1, seg.x0 : x1][seg.mask].mean())
                 ff.append((shape.area, bright, shape.major))
                 fg.append(o.group)
-            boxes = [(x0, y0, x0 + m.shape[1], y0 + m.shape[0]) for _, x0, y0, m in placed]
-            elsewhere.append(change.update(gray, boxes))
+            untracked.append(untracked_area(blobs, placed))
             if i >= skip and (keep is None or i < skip + keep):  # context frames: no masks
                 spool.add(i, placed)
             shapes.append(row)
@@ -349,7 +345,7 @@ def segment_video(
     t_end = time.perf_counter()
     return {
         "tracks": tracks,
-        "elsewhere": np.array(elsewhere[skip : skip + n_frames]),
+        "untracked": np.array(untracked[skip : skip + n_frames]),
         "fps": video_info.fps,
         "frames": n_frames,
         "method": "background",

@@ -70,7 +70,7 @@ def test_a_normal_video_gives_a_quality_summary_and_no_warning(tmp_path, caplog)
     assert (q.frames == 60).all()
     assert q.found.tolist() == [1.0, 1.0, 1.0]
     assert q.loc[0, "merged"] > 0  # they pass each other touching
-    assert q.loc[0, "untracked_motion"] == 0 and q.loc[0, "ghost_like"] == 0
+    assert q.loc[0, "untracked"] == 0 and q.loc[0, "ghost_like"] == 0
     assert "warning" not in manifest["info"]
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
     status = [u for u in Runner(load_project(project)).status_table() if u.stage == "segment"]
@@ -142,20 +142,20 @@ def _tracks(cx1: np.ndarray, cx2: np.ndarray) -> pa.Table:
     return pa.Table.from_pylist(rows, schema=TRACKS_SCHEMA)
 
 
-def test_a_detection_that_sits_still_while_something_moves_elsewhere_is_a_ghost():
+def test_a_detection_that_sits_still_while_an_animal_is_seen_untracked_is_a_ghost():
     n = 300  # 10 s at 30 fps
     walk = 20 + 0.8 * np.arange(n)
     still = np.full(n, 60.0)
-    moving_elsewhere = np.full(n, 400.0)  # an animal's area changes where no agent is
-    ghost = quality_table("v", _tracks(still, walk), 2, 30.0, 400.0, moving_elsewhere)
+    moving_untracked = np.full(n, 400.0)  # an animal's area of foreground, no agent on it
+    ghost = quality_table("v", _tracks(still, walk), 2, 30.0, 400.0, moving_untracked)
     q = ghost.to_pandas().set_index("agent")
     assert q.loc[1, "ghost_like"] > 0.95 and q.loc[2, "ghost_like"] == 0
     assert q.loc[1, "still_s"] == pytest.approx(10.0)
-    assert q.loc[0, "untracked_motion"] == 1.0
+    assert q.loc[0, "untracked"] == 1.0
     warning = quality_warning("v", ghost)
     assert "animal 1 sits motionless in" in warning and "ghost" in warning
     assert "animal 2" not in warning
-    # An animal resting while the other walks (tracked): nothing moves where no agent is.
+    # An animal resting while the other walks (tracked): no foreground where no agent is.
     resting = quality_table("v", _tracks(still, walk), 2, 30.0, 400.0, np.zeros(n))
     assert resting.to_pandas().ghost_like.max() == 0
     assert quality_warning("v", resting) is None
@@ -169,5 +169,5 @@ def test_a_detection_that_sits_still_while_something_moves_elsewhere_is_a_ghost(
         "segment/v.quality.parquet and the masks; animals that rest can be part of the "
         "background"
     )
-    with pytest.raises(ValueError, match="v: 10 frame-change values for 300 frames"):
+    with pytest.raises(ValueError, match="v: 10 untracked-area values for 300 frames"):
         quality_table("v", _tracks(gone, walk), 2, 30.0, 400.0, np.zeros(10))
