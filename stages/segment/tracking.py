@@ -686,7 +686,13 @@ def relink(
     cx, cy, features = cx.copy(), cy.copy(), features.copy()
     alone = groups < 0
     present = ~np.isnan(cx)
-    scale, informative = _feature_scales(features, alone & present, window)
+    # Motion over the drift lag: frames in which nothing moves (animals at rest, a held frame)
+    # show no posture drift and repeat one between-agent difference, so they would make
+    # any feature look informative (see _feature_scales).
+    lag = max(1, min(window, n_frames - 1))
+    moved = np.zeros((n_frames, n), bool)
+    moved[lag:] = np.hypot(cx[lag:] - cx[:-lag], cy[lag:] - cy[:-lag]) >= _DRIFT_MOTION * length
+    scale, informative = _feature_scales(features, alone & present, window, moved)
     use_features = bool(informative.any())
     if not use_features:
         log.info("relink: no feature tells the animals apart; motion only, short episodes")
@@ -792,8 +798,16 @@ def _swap(cost: np.ndarray, members: list[int], n: int, margin: float) -> list[i
     return perm
 
 
+_DRIFT_MOTION = 0.1
+"""Animal lengths an agent must move over the drift lag for its drift to count."""
+
+
 def _feature_scales(
-    features: np.ndarray, alone: np.ndarray, lag: int, min_ratio: float = 8.0
+    features: np.ndarray,
+    alone: np.ndarray,
+    lag: int,
+    moved: np.ndarray | None = None,
+    min_ratio: float = 8.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per feature: how much it drifts within one agent, and whether it tells agents apart.
 
@@ -806,15 +820,27 @@ def _feature_scales(
     male and female differ by about 5 in area and length, and a match on area made a wrong
     swap on fly_pair_3000, hence the high bar. Both statistics are unaffected by identity
     swaps of the provisional slots.
+
+    ``moved`` (F, N), when given, says which agents moved enough since ``lag`` frames before:
+    the drift counts those only, and the differences between agents only frames in which
+    one of them moved. Animals at rest drift by noise alone, so a video that is mostly rest
+    (resting flies held for 1500 frames, then 3000 frames of walking) made the area look
+    informative and the relinker swapped the flies after a touch.
     """
     n_frames, n, dims = features.shape
     scale = np.ones(dims)
     informative = np.zeros(dims, bool)
     lag = max(1, min(lag, n_frames - 1))
+    if moved is None:
+        moved = np.ones((n_frames, n), bool)
+    active = moved.any(axis=1)
     for d in range(dims):
         f = np.where(alone, features[:, :, d], np.nan)
-        within = np.abs(f[lag:] - f[:-lag]).ravel() if n_frames > lag else np.array([])
-        between = [np.abs(f[:, a] - f[:, b]) for a in range(n) for b in range(a + 1, n)]
+        if n_frames > lag:
+            within = np.where(moved[lag:], np.abs(f[lag:] - f[:-lag]), np.nan).ravel()
+        else:
+            within = np.array([])
+        between = [np.abs(f[active, a] - f[active, b]) for a in range(n) for b in range(a + 1, n)]
         within = within[np.isfinite(within)]
         between = np.concatenate(between) if between else np.array([])
         between = between[np.isfinite(between)]

@@ -44,3 +44,31 @@ def test_resting_animals_are_found_and_leave_no_ghost(tmp_path, rest):
         stray = (pred[t] > 0) & spot & (gt[t] == 0)
         assert stray.sum() < 0.05 * spot.sum(), (t, stray.sum())
     assert "warning" not in manifest["info"], manifest["info"]["warning"]
+
+
+def test_a_long_rest_does_not_make_posture_noise_look_like_identity():
+    # Two same-size animals rest (a held frame) for 200 frames, then walk for 100 and share
+    # a blob for 13 of them. At rest their area does not drift at all: counted, those frames
+    # made a 20 px area difference look like 8 drifts and the relinker swapped the animals
+    # on posture noise after the touch (the shared fly video with a held start: identity
+    # consistency 0.896).
+    from stages.segment.tracking import _feature_scales, relink
+
+    rng = np.random.default_rng(0)
+    n, rest = 300, 200
+    t = np.arange(n, dtype=float)
+    walk = np.clip(t - rest, 0, None)
+    cx = np.stack([50 + 0.8 * walk, 50 + 0.8 * walk], axis=1)
+    cy = np.stack([np.full(n, 40.0), np.full(n, 80.0)], axis=1)
+    area = np.stack([rng.normal(500, 20, n), rng.normal(520, 20, n)], axis=1)
+    area[:rest] = area[0]
+    area[263:] += [15, -15]  # posture: after the touch the smaller one looks bigger
+    feats = area[:, :, None]
+    groups = np.full((n, 2), -1)
+    groups[250:263] = 0
+    moved = np.zeros((n, 2), bool)
+    moved[25:] = np.hypot(cx[25:] - cx[:-25], cy[25:] - cy[:-25]) >= 0.1 * 20.0
+    _, informative = _feature_scales(feats, groups < 0, 25, moved)
+    assert not informative.any()
+    mapping, swaps = relink(cx, cy, feats, groups, 20.0)
+    assert swaps == [] and (mapping == np.arange(2)).all()
