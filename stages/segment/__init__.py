@@ -34,6 +34,9 @@ Outputs per video (see :data:`TRACKS_SCHEMA`, :data:`QUALITY_SCHEMA` and
     while something moved where no agent was tracked (a ghost), and its mask-area drift. When
     these look wrong the stage logs a one-line warning, which the manifest keeps (``info.warning``)
     and ``bkind status`` shows.
+``<video>.sheet.png`` (``method: background``)
+    A contact sheet: four evenly spaced frames and the six worst (agents not found, uncertain,
+    merged) with each agent's mask outline and id.
 
 Flag bits of ``tracks.flags`` (an ``int32`` bit field):
 

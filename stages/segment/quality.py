@@ -14,8 +14,10 @@ blobs the detector found anyway.
 
 from __future__ import annotations
 
+import heapq
 import math
 
+import cv2
 import numpy as np
 import pyarrow as pa
 
@@ -245,3 +247,110 @@ def quality_warning(video_id: str, quality: pa.Table) -> str | None:
         + f". Check segment/{video_id}.quality.parquet and the masks; animals that rest "
         "can be part of the background"
     )
+
+
+class ContactSheet:
+    """Frames kept during segmentation for a contact sheet: evenly spaced ones and the worst.
+
+    A frame's badness is 3 per agent not found, 2 per uncertain identity and 1 per merged
+    agent; the ``worst`` baddest frames (the first of equals) and ``regular`` evenly spaced
+    ones are kept, shrunk to ``width`` pixels across, with their agents' masks, so the sheet
+    costs no second pass over the video. Slots are provisional until :meth:`png` maps them.
+
+    Parameters
+    ----------
+    n_frames
+        Expected frames of the video (for the even spacing).
+    worst, regular
+        How many frames of each kind.
+    width
+        Width (pixels) of each tile.
+    """
+
+    def __init__(self, n_frames: int, worst: int = 6, regular: int = 4, width: int = 320):
+        self.regular = {int(round(x)) for x in np.linspace(0, max(0, n_frames - 1), regular)}
+        self.worst = worst
+        self.width = width
+        self.kept: dict[int, tuple] = {}  # frame -> (index, badness, small image, placed)
+        self._bad: list[tuple[float, int]] = []  # (badness, -frame) heap of the worst kept
+
+    @staticmethod
+    def badness(flags: list[int]) -> float:
+        """How bad a frame is, from its agents' flags."""
+        return float(
+            sum(3 * bool(f & ABSENT) + 2 * bool(f & UNCERTAIN) + bool(f & MERGED) for f in flags)
+        )
+
+    def offer(self, frame: int, index: int, gray: np.ndarray, placed: list, bad: float) -> None:
+        """Keep frame ``frame`` (pass index ``index``) if it is evenly spaced or among the worst."""
+        keep_regular = frame in self.regular
+        keep_bad = bad > 0 and (len(self._bad) < self.worst or (bad, -frame) > self._bad[0])
+        if not (keep_regular or keep_bad):
+            return
+        if keep_bad:
+            heapq.heappush(self._bad, (bad, -frame))
+            if len(self._bad) > self.worst:
+                _, old = heapq.heappop(self._bad)
+                if -old not in self.regular:
+                    self.kept.pop(-old, None)
+        if frame not in self.kept:
+            self.kept[frame] = (index, bad, self._shrink(gray), list(placed))
+
+    def _shrink(self, gray: np.ndarray) -> np.ndarray:
+        h, w = gray.shape
+        scale = min(1.0, self.width / w)
+        size = (max(1, round(w * scale)), max(1, round(h * scale)))
+        return cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+
+    def png(self, mapping: np.ndarray, height: int, width: int) -> bytes:
+        """The sheet as PNG bytes: tiles in frame order, mask outlines, final ids, captions.
+
+        Parameters
+        ----------
+        mapping
+            (F, N) final slot (0-based) of each provisional slot per pass index.
+        height, width
+            The video's frame size.
+        """
+        tiles = []
+        for frame in sorted(self.kept):
+            index, bad, small, placed = self.kept[frame]
+            labels = np.zeros((height, width), np.uint8)
+            for slot, x0, y0, m in placed:
+                final = int(mapping[index, slot - 1]) + 1
+                labels[y0 : y0 + m.shape[0], x0 : x0 + m.shape[1]][m] = final
+            sh, sw = small.shape
+            labels = cv2.resize(labels, (sw, sh), interpolation=cv2.INTER_NEAREST)
+            tile = cv2.cvtColor(small, cv2.COLOR_GRAY2BGR)
+            for agent in range(1, int(labels.max()) + 1):
+                m = (labels == agent).astype(np.uint8)
+                if not m.any():
+                    continue
+                color = _COLORS[(agent - 1) % len(_COLORS)]
+                cnts, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+                cv2.drawContours(tile, cnts, -1, color, 1)
+                ys, xs = np.nonzero(m)
+                org = (int(xs.mean()) + 4, max(10, int(ys.min()) - 2))
+                cv2.putText(tile, str(agent), org, cv2.FONT_HERSHEY_SIMPLEX, 0.4, color, 1)
+            caption = f"frame {frame}" + (f"  badness {bad:.0f}" if bad else "")
+            cv2.rectangle(tile, (0, 0), (sw, 14), (0, 0, 0), -1)
+            cv2.putText(tile, caption, (3, 11), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1)
+            tiles.append(tile)
+        if not tiles:
+            raise ValueError("contact sheet: no frames were kept")
+        cols = min(5, len(tiles))
+        th = max(t.shape[0] for t in tiles)
+        tw = max(t.shape[1] for t in tiles)
+        rows = -(-len(tiles) // cols)
+        sheet = np.zeros((rows * th, cols * tw, 3), np.uint8)
+        for k, tile in enumerate(tiles):
+            r, c = divmod(k, cols)
+            sheet[r * th : r * th + tile.shape[0], c * tw : c * tw + tile.shape[1]] = tile
+        ok, buf = cv2.imencode(".png", sheet)
+        if not ok:
+            raise ValueError("contact sheet: PNG encoding failed")
+        return buf.tobytes()
+
+
+_COLORS = ((80, 80, 255), (80, 220, 80), (255, 160, 80), (60, 220, 255), (255, 80, 220))
+"""Outline colours (BGR) per agent id."""

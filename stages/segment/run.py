@@ -26,12 +26,13 @@ from pipeline.masks import (
 )
 from pipeline.progress import progress
 from pipeline.stage import StageContext
+from pipeline.store import atomic_write_bytes
 from pipeline.video import Clip, iter_frames, prefetch, probe, source_range
-from stages.segment import RELINKED, SegmentConfig
+from stages.segment import ABSENT, RELINKED, SegmentConfig
 from stages.segment.background import SegmentError, fit_background
 from stages.segment.heading import heading_lag
 from stages.segment.measure import ABSENT_SHAPE, TrackRows, core_shape, measure
-from stages.segment.quality import quality_table, quality_warning, untracked_area
+from stages.segment.quality import ContactSheet, quality_table, quality_warning, untracked_area
 from stages.segment.tracking import Tracker, relink
 
 log = logging.getLogger(__name__)
@@ -75,6 +76,9 @@ def run(ctx: StageContext) -> None:
         ctx.video.id, tracks, ctx.project.agents, fps, info.get("animal_area"), untracked
     )
     ctx.write_table("quality", quality)
+    sheet = info.pop("sheet", None)
+    if sheet is not None:
+        ctx.record_file(atomic_write_bytes(ctx.out_dir / f"{ctx.video.id}.sheet.png", sheet))
     warning = quality_warning(ctx.video.id, quality)
     if warning is not None:
         log.warning("%s", warning)
@@ -247,6 +251,7 @@ def segment_video(
     video_info = probe(source, fps)
     untracked = []  # per frame: foreground where no agent is (see stages.segment.quality)
     n_hint = video_info.n_frames if stop is None else stop
+    sheet = ContactSheet(keep if keep is not None else max(1, n_hint - skip))
     t_fit = time.perf_counter()
     spool = _ProvisionalMasks(work_dir, video_id, model.height, model.width, n_agents)
     shapes: list[list] = []  # per frame: per provisional slot (Shape, score, flags)
@@ -291,6 +296,8 @@ def segment_video(
             untracked.append(untracked_area(blobs, placed))
             if i >= skip and (keep is None or i < skip + keep):  # context frames: no masks
                 spool.add(i, placed)
+                flags = [o.flags | (ABSENT if o.segment is None else 0) for o in obs]
+                sheet.offer(i - skip, i, gray, placed, sheet.badness(flags))
             shapes.append(row)
             cx.append(fx)
             cy.append(fy)
@@ -346,6 +353,7 @@ def segment_video(
     return {
         "tracks": tracks,
         "untracked": np.array(untracked[skip : skip + n_frames]),
+        "sheet": sheet.png(mapping, model.height, model.width),
         "fps": video_info.fps,
         "frames": n_frames,
         "method": "background",

@@ -16,7 +16,7 @@ from pipeline.config import load_project
 from pipeline.masks import masks_table
 from pipeline.runner import Runner
 from stages.segment import ABSENT, QUALITY_SCHEMA, TRACKS_SCHEMA
-from stages.segment.quality import quality_table, quality_warning
+from stages.segment.quality import ContactSheet, quality_table, quality_warning
 from tests.stages.test_segment import H, W, ellipse_world, run_segment, write_frames, write_project
 
 
@@ -171,3 +171,34 @@ def test_a_detection_that_sits_still_while_an_animal_is_seen_untracked_is_a_ghos
     )
     with pytest.raises(ValueError, match="v: 10 untracked-area values for 300 frames"):
         quality_table("v", _tracks(gone, walk), 2, 30.0, 400.0, np.zeros(10))
+
+
+def test_contact_sheet_keeps_the_worst_and_evenly_spaced_frames():
+    sheet = ContactSheet(100, worst=3, regular=3, width=80)
+    gray = np.full((60, 160), 120, np.uint8)
+    mask = np.ones((10, 20), bool)
+    bad = {7: 3.0, 20: 1.0, 31: 5.0, 42: 2.0, 55: 3.0}
+    for t in range(100):
+        placed = [(1, 10, 30, mask), (2, 100, 30, mask)]
+        sheet.offer(t, t, gray, placed, bad.get(t, 0.0))
+    # evenly spaced 0, 50, 99; the worst three: 31 (5), then 7 and 55 (3; the earlier first)
+    assert sorted(sheet.kept) == [0, 7, 31, 50, 55, 99]
+    mapping = np.tile([1, 0], (100, 1))  # the relinker swapped the two slots everywhere
+    img = cv2.imdecode(np.frombuffer(sheet.png(mapping, 60, 160), np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == (2 * 30, 5 * 80, 3)
+    # Provisional slot 1 (left) is final agent 2: its outline has agent 2's colour.
+    tile = img[:30, :80]
+    left = tile[14:22, 4:16].reshape(-1, 3)  # below the caption
+    assert (left == (80, 220, 80)).all(axis=1).any() and not (left == (80, 80, 255)).all(
+        axis=1
+    ).any()
+
+
+def test_the_segment_stage_writes_a_contact_sheet(tmp_path):
+    frames, _ = ellipse_world(n_frames=30)
+    _, manifest, _ = _segment(tmp_path, frames)
+    path = tmp_path / "work" / "segment" / "v.sheet.png"
+    img = cv2.imread(str(path))
+    # 4 evenly spaced frames and the 6 worst (merged while they pass), in rows of 5
+    assert img is not None and img.shape[1] == 5 * W and img.shape[0] >= 2 * H
+    assert "segment/v.sheet.png" in [o["path"] for o in manifest["outputs"]]
