@@ -491,7 +491,7 @@ def fit_background(
     if polarity == "auto":
         polarity = _auto_polarity(samples, bg)
     if polarity != "both":
-        bg = _floor(path, samples, bg, polarity)
+        bg = _floor(path, samples, bg, polarity, n_agents)
     roi_img = _roi_image(height, width, roi, roi_mask)
 
     def model_for(background: np.ndarray, t: float, low: float | None) -> BackgroundModel:
@@ -609,17 +609,22 @@ _FLOOR_REACH = 8
 """Pixels this close to where the samples show a resting animal are checked with more samples."""
 
 
-def _floor(path, samples: np.ndarray, bg: np.ndarray, polarity: str) -> np.ndarray:
+def _floor(path, samples: np.ndarray, bg: np.ndarray, polarity: str, n_agents: int) -> np.ndarray:
     """The arena floor where the median holds an animal that rested in most samples.
 
     Animals only darken (``dark-on-light``) or lighten (``light-on-dark``) the floor, so the
     floor is at the bright (dark) end of a pixel's samples: the *edge*, the third brightest
     (darkest) sample. Where the edge is brighter (darker) than the median by more than the
     noise allows, the median is an animal's. There (and within :data:`_FLOOR_REACH` px, where
-    the floor was seen too rarely among the first samples to show),
-    with :data:`_FLOOR_MORE` times the samples read from ``path``, the background becomes
+    the floor was seen too rarely among the first samples to show), the background becomes
     the median of the samples near the edge (within that tolerance): the floor, seen in the
     frames before the animal came or after it left. Elsewhere the median is kept.
+
+    When that region is at least half an animal (a whole animal rested), the floor is taken
+    from :data:`_FLOOR_MORE` times the samples, read again from ``path``: under an animal
+    that rested for most of the video it shows in few frames. A smaller region (part of an
+    animal that kept still, 630 px of a 3270 px fly on ``fly_pair_3000``) uses the first
+    samples: reading more would cost more than the rest of the background fit.
     """
     k = samples.shape[0]
     sign = 1 if polarity == "dark-on-light" else -1
@@ -637,7 +642,12 @@ def _floor(path, samples: np.ndarray, bg: np.ndarray, polarity: str) -> np.ndarr
         return bg
     region = cv2.dilate(hidden.view(np.uint8), _disk(_FLOOR_REACH)) > 0
     ys, xs = np.nonzero(region)
-    more = sample_frames(path, _FLOOR_MORE * k, gray=True)
+    # A rough animal area: the pixels a sample shows off the median, per animal.
+    sub = sign * (bg[::2, ::2].astype(np.int16) - samples[:, ::2, ::2].astype(np.int16))
+    animal = 4.0 * float(np.count_nonzero(sub > tol)) / (k * max(1, n_agents))
+    more = samples
+    if hidden.sum() >= 0.5 * animal:
+        more = sample_frames(path, _FLOOR_MORE * k, gray=True)
     vals = more[:, ys, xs]
     edge = edge_of(vals)
     floor = sign * (edge.astype(np.int16) - bg[ys, xs].astype(np.int16)) > tol
