@@ -62,6 +62,10 @@ class Conv1DParams:
         Adam training schedule.
     multilabel
         Independent sigmoid per behaviour instead of one softmax.
+    class_weight
+        ``"balanced"``: the cross-entropy weighs each behaviour by ``n / (C * n_c)`` of its
+        train frames (multi-label: positives by ``negatives / positives``); ``"none"``: the
+        CalMS21 baseline's unweighted loss.
     """
 
     window: int = 100
@@ -73,8 +77,11 @@ class Conv1DParams:
     batch_size: int = 128
     lr: float = 1e-3
     multilabel: bool = False
+    class_weight: str = "none"
 
     def __post_init__(self) -> None:
+        if self.class_weight not in ("balanced", "none"):
+            raise ValueError(f"class_weight must be balanced or none, got {self.class_weight!r}")
         if self.window < 0 or self.stride < 1:
             raise ValueError(
                 f"window must be >= 0 and stride >= 1 (got {self.window}, {self.stride})"
@@ -252,6 +259,22 @@ class Conv1DClassifier:
         return cls(net, normaliser, params, state["n_classes"])
 
 
+def loss_function(targets: torch.Tensor, n_classes: int, params: Conv1DParams) -> nn.Module:
+    """The training loss, weighted by behaviour when ``params.class_weight`` is balanced."""
+    if params.multilabel:
+        if params.class_weight == "none":
+            return nn.BCEWithLogitsLoss()
+        pos = targets.sum(dim=0)
+        return nn.BCEWithLogitsLoss(pos_weight=(len(targets) - pos) / pos.clamp(min=1))
+    if params.class_weight == "none":
+        return nn.CrossEntropyLoss()
+    counts = torch.bincount(targets, minlength=n_classes).double()
+    seen = counts > 0
+    weight = torch.zeros(n_classes, dtype=torch.float64, device=targets.device)
+    weight[seen] = len(targets) / (seen.sum() * counts[seen])
+    return nn.CrossEntropyLoss(weight=weight.float())
+
+
 def train_conv1d(
     features: Sequence[np.ndarray],
     targets: Sequence[np.ndarray],
@@ -318,7 +341,7 @@ def train_conv1d(
 
     net = Conv1DNet(n_features, n_classes, params).to(device)
     optimiser = torch.optim.Adam(net.parameters(), lr=params.lr)
-    loss_fn = nn.BCEWithLogitsLoss() if params.multilabel else nn.CrossEntropyLoss()
+    loss_fn = loss_function(target_all, n_classes, params)
     history = []
     for epoch in progress(range(params.epochs), desc=f"classify seed {seed}", total=params.epochs):
         net.train()

@@ -1,17 +1,20 @@
-"""The ``classify`` stage: the 1D-conv behaviour classifier, trained on the train split.
+"""The ``classify`` stage: a behaviour classifier, trained on the train split.
 
 A global stage. It reads the ``features`` table of every video and the behaviour labels of
-the videos that have them (project inputs), trains
-:class:`~classifiers.conv1d.Conv1DClassifier` on the labelled train videos once per seed,
-and predicts every frame of every video.
+the videos that have them (project inputs), trains a classifier on the labelled train videos
+once per seed, and predicts every frame of every video. ``classifier: conv1d`` (the default)
+is the CalMS21 1D-conv baseline (:class:`~classifiers.conv1d.Conv1DClassifier`), as in the
+papers' protocol; ``classifier: gbm`` is gradient-boosted trees on windowed features
+(:class:`~classifiers.gbm.GBMClassifier`), which often wins on small projects.
 
 Outputs (``<workdir>/classify/``):
 
 * ``<video>.parquet``: video_id, frame int32, seed int32 and one float32 probability column
   per behaviour (named after the behaviour; ``other`` included), one row per frame and seed;
 * ``history.parquet``: seed, epoch, loss (mean train cross-entropy), seconds;
-* ``models.pt``: ``{"behaviours", "features", "models": {seed: Conv1DClassifier.state()}}``,
-  enough to apply the classifiers to new videos.
+* ``models.pt``: ``{"behaviours", "features", "classifier", "models": {seed: state}}`` (the
+  classifier's ``state()``), enough to apply the classifiers to new videos; it loads with
+  ``torch.load(..., weights_only=True)``.
 
 The behaviours are the names in all label files (train and test) plus ``other``, sorted with
 ``other`` last; a behaviour with no train frame is warned about (the classifier cannot learn
@@ -65,7 +68,21 @@ class ClassifyConfig:
     channels, kernel_size, dropout
         Convolution blocks.
     multilabel
-        Independent sigmoid per behaviour (for labels with overlapping behaviours).
+        Independent sigmoid per behaviour (for labels with overlapping behaviours; conv1d only).
+    classifier
+        ``conv1d``: the CalMS21 1D-conv baseline (the settings above); ``gbm``: gradient-boosted
+        trees on windowed features (the ``gbm_`` settings).
+    class_weight
+        ``balanced``: each behaviour's train frames weigh ``n / (C * n_c)`` in the loss, so a
+        rare behaviour counts as much as a common one; ``none``: every frame weighs 1;
+        ``auto``: balanced for ``gbm``, none for ``conv1d`` (the papers' protocol).
+    gbm_windows
+        Half-widths (frames) of the windows whose mean, std and change describe each frame.
+    gbm_iterations, gbm_learning_rate, gbm_leaf_nodes
+        Boosting iterations (one tree per behaviour each), learning rate and leaves per tree.
+    gbm_train_stride
+        Train on every n-th labelled frame; seed s starts at frame ``s mod n``, so the seeds
+        see different frames.
     features
         ``"all"`` feature columns, or a list of column-name prefixes to keep
         (e.g. ``["speed", "dist"]``).
@@ -81,7 +98,59 @@ class ClassifyConfig:
     kernel_size: int = 5
     dropout: float = 0.5
     multilabel: bool = False
+    classifier: Literal["conv1d", "gbm"] = "conv1d"
+    class_weight: Literal["auto", "balanced", "none"] = "auto"
+    gbm_windows: tuple[int, ...] = (4, 16, 48)
+    gbm_iterations: int = 150
+    gbm_learning_rate: float = 0.1
+    gbm_leaf_nodes: int = 31
+    gbm_train_stride: int = 2
     features: Literal["all"] | tuple[str, ...] = "all"
+
+    def balanced(self) -> bool:
+        """Whether the loss weighs behaviours by the inverse of their train frames."""
+        if self.class_weight == "auto":
+            return self.classifier == "gbm"
+        return self.class_weight == "balanced"
+
+    def conv1d_params(self):
+        """The :class:`~classifiers.conv1d.Conv1DParams` of these settings."""
+        from classifiers.conv1d import Conv1DParams
+
+        return Conv1DParams(
+            window=self.window,
+            stride=self.stride,
+            channels=tuple(self.channels),
+            kernel_size=self.kernel_size,
+            dropout=self.dropout,
+            epochs=self.epochs,
+            batch_size=self.batch_size,
+            lr=self.lr,
+            multilabel=self.multilabel,
+            class_weight="balanced" if self.balanced() else "none",
+        )
+
+    def gbm_params(self):
+        """The :class:`~classifiers.gbm.GBMParams` of these settings."""
+        from classifiers.gbm import GBMParams
+
+        return GBMParams(
+            windows=tuple(self.gbm_windows),
+            max_iter=self.gbm_iterations,
+            learning_rate=self.gbm_learning_rate,
+            max_leaf_nodes=self.gbm_leaf_nodes,
+            class_weight="balanced" if self.balanced() else "none",
+            train_stride=self.gbm_train_stride,
+        )
+
+    def validate(self) -> None:
+        """Check the chosen classifier's settings when the project loads."""
+        if self.classifier == "gbm":
+            if self.multilabel:
+                raise ValueError("multilabel: is for classifier: conv1d only")
+            self.gbm_params()
+        else:
+            self.conv1d_params()
 
 
 def _inputs(project: Project, video: VideoSpec) -> list[Path]:
@@ -99,9 +168,9 @@ STAGE = Stage(
         Artifact("models", None, per_video=False, filename="models.pt"),
     ),
     run="stages.classify:run",
-    code=("stages.classify", "classifiers.conv1d", "evaluation.metrics"),
+    code=("stages.classify", "classifiers.conv1d", "classifiers.gbm", "evaluation.metrics"),
     inputs=_inputs,
-    description="1D-conv behaviour classifier: per-frame behaviour probabilities",
+    description="behaviour classifier (1D-conv or boosted trees): per-frame probabilities",
 )
 
 
@@ -174,27 +243,29 @@ def _contiguous(frames: np.ndarray, values: np.ndarray, source: str):
     return full, out, rows
 
 
+def _trainer(cfg: ClassifyConfig):
+    """``fit(features, targets, n_classes, seed, device)`` for the configured classifier."""
+    if cfg.classifier == "gbm":
+        from classifiers.gbm import train_gbm
+
+        gbm = cfg.gbm_params()
+        return lambda x, y, c, seed, _device: train_gbm(x, y, c, gbm, seed=seed)
+    from classifiers.conv1d import train_conv1d
+
+    conv = cfg.conv1d_params()
+    return lambda x, y, c, seed, device: train_conv1d(x, y, c, conv, seed=seed, device=device)
+
+
 def run(ctx) -> None:
     """Train one classifier per seed on the train videos and predict every video."""
     import pandas as pd
     import torch
 
-    from classifiers.conv1d import Conv1DParams, train_conv1d
     from evaluation.metrics import behaviour_vocabulary, labels_to_targets
     from pipeline.store import atomic_path
 
     cfg = ctx.config
-    params = Conv1DParams(
-        window=cfg.window,
-        stride=cfg.stride,
-        channels=tuple(cfg.channels),
-        kernel_size=cfg.kernel_size,
-        dropout=cfg.dropout,
-        epochs=cfg.epochs,
-        batch_size=cfg.batch_size,
-        lr=cfg.lr,
-        multilabel=cfg.multilabel,
-    )
+    fit = _trainer(cfg)
     if not cfg.seeds:
         raise ValueError(f"{ctx.project.path}: stages.classify.seeds: give at least one seed")
 
@@ -261,9 +332,7 @@ def run(ctx) -> None:
     preds: list[list[np.ndarray]] = [[] for _ in videos]
     history, models = [], {}
     for seed in cfg.seeds:
-        clf = train_conv1d(
-            train_x, train_y, len(behaviours), params, seed=int(seed), device=ctx.device
-        )
+        clf = fit(train_x, train_y, len(behaviours), int(seed), ctx.device)
         history.extend(clf.history)
         models[int(seed)] = clf.state()
         probs = clf.predict_proba([values for _, _, values, *_ in videos], device=ctx.device)
@@ -285,7 +354,15 @@ def run(ctx) -> None:
     ctx.write_table("history", pd.DataFrame(history))
     path = ctx.path("models")
     with atomic_path(path) as tmp:
-        torch.save({"behaviours": behaviours, "features": columns, "models": models}, tmp)
+        torch.save(
+            {
+                "behaviours": behaviours,
+                "features": columns,
+                "classifier": cfg.classifier,
+                "models": models,
+            },
+            tmp,
+        )
     ctx.record_file(path)
     epoch_s = [h["seconds"] for h in history]
     ctx.info.update(
@@ -293,6 +370,8 @@ def run(ctx) -> None:
             "behaviours": behaviours,
             "n_features": len(columns),
             "n_train_frames": n_train,
+            "classifier": cfg.classifier,
+            "class_weight": "balanced" if cfg.balanced() else "none",
             "seconds_per_epoch": float(np.mean(epoch_s)),
         }
     )

@@ -212,3 +212,68 @@ def test_bad_projects_fail_clearly(tmp_path):
     other.to_parquet(tmp_path / "d" / "labels" / "v1.parquet")
     with pytest.raises(ValueError, match=r"v1\.parquet: no rows for video 'v1'"):
         run_stages(path, [TOY_FEATURES, CLASSIFY])
+
+
+GBM = {"classifier": "gbm", "seeds": [1, 2], "gbm_windows": [3, 8], "gbm_iterations": 30}
+
+
+def test_gbm_classifier_through_the_stage(tmp_path):
+    from classifiers.gbm import GBMClassifier
+
+    path = write_toy_project(tmp_path, classify=GBM)
+    run_stages(path, [TOY_FEATURES, CLASSIFY])
+    out = tmp_path / "work" / "classify"
+    behaviours = ["down", "up", "other"]
+    df = read_table(out / "v2.parquet", CLASSIFY.artifact("").spec).to_pandas()
+    assert df.columns.tolist() == ["video_id", "frame", "seed", *behaviours]
+    labels = pd.read_parquet(tmp_path / "labels" / "v2.parquet")
+    truth = np.full(1200, 2)
+    truth[labels.frame] = [behaviours.index(b) for b in labels.behavior]
+    by_seed = {s: d.sort_values("frame")[behaviours].to_numpy() for s, d in df.groupby("seed")}
+    ap = average_precision(truth, by_seed[1], behaviours)
+    assert ap["up"] > 0.8 and ap["down"] > 0.8, ap
+    # The seeds train on different frames (seed mod gbm_train_stride), so they differ.
+    assert not np.allclose(by_seed[1], by_seed[2])
+    manifest = yaml.safe_load((out / "manifest.json").read_text())
+    assert manifest["info"]["classifier"] == "gbm"
+    assert manifest["info"]["class_weight"] == "balanced"  # auto: balanced for gbm
+    # The models load without pickle and reproduce the written probabilities.
+    blob = torch.load(out / "models.pt", weights_only=True)
+    assert blob["classifier"] == "gbm"
+    clf = GBMClassifier.from_state(blob["models"][1])
+    x = pd.read_parquet(tmp_path / "toy" / "v2.parquet")[blob["features"]].to_numpy()
+    np.testing.assert_allclose(clf.predict_proba([x])[0], by_seed[1], atol=1e-6)
+
+
+def test_class_weights_change_the_loss_on_an_imbalanced_set():
+    from classifiers.conv1d import Conv1DParams, loss_function
+
+    y = torch.tensor([0] * 95 + [1] * 5)
+    logits = torch.zeros(100, 3)
+    logits[:, 0] = 2.0  # confident in the common class
+    plain = loss_function(y, 3, Conv1DParams(class_weight="none"))(logits, y)
+    weighted = loss_function(y, 3, Conv1DParams(class_weight="balanced"))(logits, y)
+    # The rare class's errors weigh 19x the common class's: the mean loss rises.
+    assert float(weighted) > 2 * float(plain)
+    ml = torch.zeros(100, 3)
+    ml[:5, 1] = 1
+    pos = loss_function(ml, 3, Conv1DParams(multilabel=True, class_weight="balanced"))
+    # negatives / positives; a behaviour with no positive frame divides by 1
+    assert pos.pos_weight.tolist() == pytest.approx([100, 95 / 5, 100])
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"classifier": "gbm", "multilabel": True}, r"stages\.classify: multilabel: is for"),
+        ({"classifier": "gbm", "gbm_windows": [0]}, r"stages\.classify: windows must be"),
+        ({"class_weight": "sometimes"}, r"stages\.classify\.class_weight"),
+        ({"window": 2, "channels": [8, 8, 8]}, r"stages\.classify: a window of 5 steps"),
+    ],
+)
+def test_classifier_settings_are_checked_when_the_project_loads(tmp_path, settings, message):
+    from pipeline.config import ProjectError
+
+    path = write_toy_project(tmp_path, n=50, classify={**SMALL, **settings})
+    with pytest.raises(ProjectError, match=message):
+        load_project(path, stages=[TOY_FEATURES, CLASSIFY])

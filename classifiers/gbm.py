@@ -1,0 +1,311 @@
+"""Gradient-boosted trees on windowed features: the small-data behaviour classifier.
+
+The kind of model SimBA and JAABA users already trust: every frame is described by its own
+features and, for each half-width ``w`` of ``windows``, the mean, the standard deviation and
+the change (mean of ``t .. t+w`` minus mean of ``t-w .. t``) of every feature over the frames
+``t-w .. t+w``. Windows are cut at the ends of each video (never mixing two videos) and skip
+non-finite values (an agent missing from a frame); a window with no finite value is NaN,
+which the trees route as missing. scikit-learn's ``HistGradientBoostingClassifier`` learns
+one tree per behaviour and boosting iteration, with balanced class weights by default (a rare
+behaviour counts as much as a common one) and a fixed number of iterations (its own early
+stopping would validate on frames that neighbour the training frames).
+
+The fitted trees are exported to plain arrays (:meth:`GBMClassifier.state`), so a saved
+classifier loads with ``torch.load(..., weights_only=True)``, needs no pickle, and predicts
+with the same code that wrote the run's predictions. Prediction computes the windowed
+features in chunks of frames, so memory does not grow with the length of a video.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+logger = logging.getLogger(__name__)
+
+#: Fields of a tree node that prediction needs (from scikit-learn's predictor records).
+NODE_FIELDS = ("value", "feature_idx", "num_threshold", "missing_go_to_left", "left", "right")
+CHUNK = 4096  # frames of windowed features held at once when predicting
+
+
+@dataclass(frozen=True)
+class GBMParams:
+    """Hyper-parameters of the gradient-boosted classifier.
+
+    Attributes
+    ----------
+    windows
+        Half-widths (frames) of the windows whose mean, std and change describe a frame.
+    max_iter, learning_rate, max_leaf_nodes, l2_regularization
+        Boosting schedule and tree size (scikit-learn's names).
+    class_weight
+        ``"balanced"``: each behaviour's frames weigh ``n / (C * n_c)``; ``"none"``: 1.
+    train_stride
+        Train on every ``train_stride``-th labelled frame (neighbouring frames are nearly
+        copies of each other; a stride of 2 halves the cost and loses little).
+    """
+
+    windows: tuple[int, ...] = (4, 16, 48)
+    max_iter: int = 150
+    learning_rate: float = 0.1
+    max_leaf_nodes: int = 31
+    l2_regularization: float = 1.0
+    class_weight: str = "balanced"
+    train_stride: int = 2
+
+    def __post_init__(self) -> None:
+        if not self.windows or min(self.windows) < 1:
+            raise ValueError(f"windows must be positive half-widths, got {list(self.windows)}")
+        if self.max_iter < 1 or self.max_leaf_nodes < 2 or self.train_stride < 1:
+            raise ValueError("max_iter, train_stride must be >= 1 and max_leaf_nodes >= 2")
+        if not 0 < self.learning_rate <= 1 or self.l2_regularization < 0:
+            raise ValueError("learning_rate must be in (0, 1] and l2_regularization >= 0")
+        if self.class_weight not in ("balanced", "none"):
+            raise ValueError(f"class_weight must be balanced or none, got {self.class_weight!r}")
+
+    @property
+    def margin(self) -> int:
+        """Frames each side that one frame's windowed features read."""
+        return max(self.windows)
+
+
+def _window_sums(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cumulative sums (with a leading zero row) of finite values, their squares and counts."""
+    finite = np.isfinite(x)
+    v = np.where(finite, x, 0.0).astype(np.float64)
+    zero = np.zeros((1, x.shape[1]))
+    s = np.concatenate([zero, np.cumsum(v, axis=0)])
+    s2 = np.concatenate([zero, np.cumsum(v * v, axis=0)])
+    c = np.concatenate([zero, np.cumsum(finite, axis=0, dtype=np.float64)])
+    return s, s2, c
+
+
+def window_features(x: np.ndarray, windows: Sequence[int], rows: slice | None = None) -> np.ndarray:
+    """Windowed features ``(n, F * (1 + 3 * len(windows)))`` float32 of one video's ``(n, F)``.
+
+    Column blocks: the features themselves, then for each half-width the mean, std and change
+    (module docstring). ``rows`` selects the frames to describe (windows still read the
+    frames around them).
+    """
+    n = len(x)
+    rows = rows or slice(0, n)
+    t = np.arange(n)[rows]
+    s, s2, c = _window_sums(x)
+
+    def mean_between(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cnt = c[hi] - c[lo]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return (s[hi] - s[lo]) / cnt, cnt
+
+    blocks = [x[rows].astype(np.float32)]
+    for w in windows:
+        lo, hi, mid = np.maximum(t - w, 0), np.minimum(t + w + 1, n), t + 1
+        mean, cnt = mean_between(lo, hi)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            var = (s2[hi] - s2[lo]) / cnt - mean**2
+        std = np.sqrt(np.maximum(var, 0.0))
+        change = mean_between(mid - 1, hi)[0] - mean_between(lo, mid)[0]
+        blocks += [mean.astype(np.float32), std.astype(np.float32), change.astype(np.float32)]
+    return np.concatenate(blocks, axis=1)
+
+
+def _tree_arrays(nodes: np.ndarray) -> dict[str, torch.Tensor]:
+    return {f: torch.from_numpy(np.ascontiguousarray(nodes[f])) for f in NODE_FIELDS}
+
+
+def _tree_predict(tree: dict[str, np.ndarray], x: np.ndarray) -> np.ndarray:
+    """Leaf values of one exported tree for the rows of ``x`` (scikit-learn's routing)."""
+    idx = np.zeros(len(x), np.int64)
+    rows = np.arange(len(x))
+    left, right = tree["left"].astype(np.int64), tree["right"].astype(np.int64)
+    leaf = left == 0  # scikit-learn's leaves have no children (index 0 is the root)
+    active = ~leaf[idx]
+    while active.any():
+        i = idx[active]
+        v = x[rows[active], tree["feature_idx"][i]]
+        go_left = np.where(
+            np.isnan(v), tree["missing_go_to_left"][i] == 1, v <= tree["num_threshold"][i]
+        )
+        idx[active] = np.where(go_left, left[i], right[i])
+        active = ~leaf[idx]
+    return tree["value"][idx]
+
+
+@dataclass
+class GBMClassifier:
+    """A trained classifier: exported trees and parameters (see :func:`train_gbm`)."""
+
+    params: GBMParams
+    n_classes: int
+    n_inputs: int
+    classes: list[int]  # behaviour index of each score column (behaviours seen in training)
+    baseline: np.ndarray  # (len(classes),) or (1,) raw score before the first tree
+    trees: list[list[dict[str, np.ndarray]]]  # [iteration][score column]
+    history: list[dict] = field(default_factory=list)
+
+    def _proba(self, feats: np.ndarray) -> np.ndarray:
+        k = len(self.baseline)
+        raw = np.tile(self.baseline.astype(np.float64), (len(feats), 1))
+        for iteration in self.trees:
+            for j in range(k):
+                raw[:, j] += _tree_predict(iteration[j], feats)
+        if k == 1:  # two behaviours seen in training: one logistic score
+            p1 = 1.0 / (1.0 + np.exp(-raw[:, 0]))
+            seen = np.stack([1.0 - p1, p1], axis=1)
+        else:
+            raw -= raw.max(axis=1, keepdims=True)
+            e = np.exp(raw)
+            seen = e / e.sum(axis=1, keepdims=True)
+        out = np.zeros((len(feats), self.n_classes), np.float32)
+        out[:, self.classes] = seen
+        return out
+
+    def predict_proba(self, videos: Sequence[np.ndarray], device: str = "cpu") -> list[np.ndarray]:
+        """Per-frame probabilities ``(n_i, C)`` float32 for each video's raw features.
+
+        ``device`` is accepted for the same call as the 1D-conv classifier; trees run on the CPU.
+        """
+        out = []
+        for x in videos:
+            if x.ndim != 2 or x.shape[1] != self.n_inputs:
+                raise ValueError(f"features must be (n, {self.n_inputs}), got {x.shape}")
+            parts, m = [], self.params.margin
+            for s in range(0, len(x), CHUNK):
+                e = min(s + CHUNK, len(x))
+                lo, hi = max(0, s - m), min(len(x), e + m)
+                feats = window_features(x[lo:hi], self.params.windows, slice(s - lo, e - lo))
+                parts.append(self._proba(feats))
+            out.append(
+                np.concatenate(parts) if parts else np.zeros((0, self.n_classes), np.float32)
+            )
+        return out
+
+    def state(self) -> dict:
+        """Trees and parameters as plain containers and tensors (``weights_only`` loadable)."""
+        return {
+            "kind": "gbm",
+            "params": {
+                k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.params).items()
+            },
+            "n_classes": self.n_classes,
+            "n_inputs": self.n_inputs,
+            "classes": list(self.classes),
+            "baseline": torch.from_numpy(np.asarray(self.baseline, np.float64)),
+            "trees": [
+                [{f: torch.as_tensor(t[f]) for f in NODE_FIELDS} for t in it] for it in self.trees
+            ],
+        }
+
+    @classmethod
+    def from_state(cls, state: dict) -> GBMClassifier:
+        """Rebuild a classifier from :meth:`state`."""
+        params = GBMParams(**{**state["params"], "windows": tuple(state["params"]["windows"])})
+        trees = [[{f: t[f].numpy() for f in NODE_FIELDS} for t in it] for it in state["trees"]]
+        return cls(
+            params,
+            int(state["n_classes"]),
+            int(state["n_inputs"]),
+            [int(c) for c in state["classes"]],
+            state["baseline"].numpy(),
+            trees,
+        )
+
+
+def class_weights(y: np.ndarray, n_classes: int) -> np.ndarray:
+    """Per-class weights ``n / (C_seen * n_c)`` of the labelled frames ``y`` (0 for unseen)."""
+    counts = np.bincount(y, minlength=n_classes).astype(np.float64)
+    seen = counts > 0
+    w = np.zeros(n_classes)
+    w[seen] = len(y) / (seen.sum() * counts[seen])
+    return w
+
+
+def train_gbm(
+    features: Sequence[np.ndarray],
+    targets: Sequence[np.ndarray],
+    n_classes: int,
+    params: GBMParams | None = None,
+    *,
+    seed: int = 42,
+) -> GBMClassifier:
+    """Train the classifier on the frames of the given (train) videos.
+
+    Parameters
+    ----------
+    features
+        One ``(n_i, F)`` array of raw features per video (NaN allowed).
+    targets
+        Per video: ``(n_i,)`` class indices (-1: frame not used for training).
+    n_classes
+        Number of behaviours ``C``.
+    params
+        Hyper-parameters.
+    seed
+        Which of every ``train_stride`` labelled frames are trained on (``seed mod stride``),
+        and scikit-learn's random state.
+
+    Returns
+    -------
+    GBMClassifier
+        With ``history``: one dict (seed, epoch 0, loss: mean train log-loss, seconds).
+    """
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    params = params or GBMParams()
+    if len(features) != len(targets) or not features:
+        raise ValueError("features and targets must be non-empty lists of the same length")
+    n_inputs = features[0].shape[1]
+    xs, ys = [], []
+    for i, (f, t) in enumerate(zip(features, targets, strict=True)):
+        if f.ndim != 2 or f.shape[1] != n_inputs:
+            raise ValueError(f"video {i}: features must be (n, {n_inputs}), got {f.shape}")
+        if t.ndim != 1 or len(t) != len(f) or t.max(initial=-1) >= n_classes:
+            raise ValueError(f"video {i}: targets must be ({len(f)},) class indices < {n_classes}")
+        keep = np.flatnonzero(t >= 0)[seed % params.train_stride :: params.train_stride]
+        rows = window_features(f, params.windows)[keep]
+        xs.append(rows)
+        ys.append(t[keep])
+    x, y = np.concatenate(xs), np.concatenate(ys).astype(np.int64)
+    if len(np.unique(y)) < 2:
+        raise ValueError(
+            f"gbm needs at least two behaviours among the train frames, got {np.unique(y).tolist()}"
+        )
+    weights = class_weights(y, n_classes)[y] if params.class_weight == "balanced" else None
+    t0 = time.perf_counter()
+    model = HistGradientBoostingClassifier(
+        max_iter=params.max_iter,
+        learning_rate=params.learning_rate,
+        max_leaf_nodes=params.max_leaf_nodes,
+        l2_regularization=params.l2_regularization,
+        early_stopping=False,
+        random_state=seed,
+    )
+    model.fit(x, y, sample_weight=weights)
+    trees = [[_tree_arrays(p.nodes) for p in it] for it in model._predictors]
+    clf = GBMClassifier(
+        params,
+        n_classes,
+        n_inputs,
+        [int(c) for c in model.classes_],
+        np.asarray(model._baseline_prediction, np.float64).ravel(),
+        [[{f: v.numpy() for f, v in t.items()} for t in it] for it in trees],
+    )
+    p = clf._proba(x)
+    loss = float(-np.mean(np.log(np.clip(p[np.arange(len(y)), y], 1e-12, None))))
+    clf.history.append(
+        {"seed": seed, "epoch": 0, "loss": loss, "seconds": time.perf_counter() - t0}
+    )
+    logger.info(
+        "gbm seed %d: %d frames x %d inputs, %d trees in %.1f s, train log-loss %.4f",
+        seed,
+        *x.shape,
+        sum(len(it) for it in trees),
+        clf.history[-1]["seconds"],
+        loss,
+    )
+    return clf
