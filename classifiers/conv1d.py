@@ -243,8 +243,9 @@ class Conv1DClassifier:
         """Weights, normaliser and parameters as a ``torch.save``-able dict."""
         return {
             "state_dict": self.net.state_dict(),
-            "mean": self.normaliser.mean,
-            "std": self.normaliser.std,
+            # tensors, not numpy arrays: the file then loads with weights_only=True
+            "mean": torch.from_numpy(np.asarray(self.normaliser.mean)),
+            "std": torch.from_numpy(np.asarray(self.normaliser.std)),
             "params": asdict(self.params),
             "n_classes": self.n_classes,
         }
@@ -255,7 +256,9 @@ class Conv1DClassifier:
         params = Conv1DParams(**{**state["params"], "channels": tuple(state["params"]["channels"])})
         net = Conv1DNet(len(state["mean"]), state["n_classes"], params)
         net.load_state_dict(state["state_dict"])
-        normaliser = FeatureNormaliser(np.asarray(state["mean"]), np.asarray(state["std"]))
+        normaliser = FeatureNormaliser(
+            np.asarray(state["mean"], np.float32), np.asarray(state["std"], np.float32)
+        )
         return cls(net, normaliser, params, state["n_classes"])
 
 
@@ -283,6 +286,8 @@ def train_conv1d(
     *,
     seed: int = 42,
     device: str = "cpu",
+    validation: Sequence[np.ndarray] | None = None,
+    patience: int = 3,
 ) -> Conv1DClassifier:
     """Train the classifier on the frames of the given (train) videos.
 
@@ -301,11 +306,19 @@ def train_conv1d(
         Seeds weight initialisation, dropout and batch order.
     device
         ``"cpu"`` or ``"cuda"``.
+    validation
+        Per video, ``(n_i,)`` class indices of held-out validation frames of the same videos
+        (-1 elsewhere; :func:`classifiers.validation.split_validation`). Training then stops
+        once the validation loss has not improved for ``patience`` epochs, and the weights of
+        the epoch with the lowest validation loss are kept. Single-label only.
+    patience
+        Epochs without a lower validation loss before training stops.
 
     Returns
     -------
     Conv1DClassifier
-        With ``history``: one dict per epoch (seed, epoch, loss, seconds).
+        With ``history``: one dict per epoch (seed, epoch, loss, val_loss (NaN without
+        validation), best (the kept epoch), seconds).
     """
     params = params or Conv1DParams()
     if len(features) != len(targets) or not features:
@@ -338,11 +351,23 @@ def train_conv1d(
         raise ValueError("no labelled train frame")
     target_all = target_all.to(device)
     offsets = torch.as_tensor(params.offsets, device=device)
+    if validation is not None:
+        if params.multilabel:
+            raise ValueError("a validation share is for single-label targets only")
+        val_keep = [np.flatnonzero(np.asarray(v) >= 0) for v in validation]
+        val_positions = np.concatenate([data.positions(i, k) for i, k in enumerate(val_keep)])
+        val_targets = torch.as_tensor(
+            np.concatenate([np.asarray(v)[k] for v, k in zip(validation, val_keep, strict=True)]),
+            device=device,
+        )
+        if len(val_positions) == 0:
+            raise ValueError("the validation share holds no labelled frame")
 
     net = Conv1DNet(n_features, n_classes, params).to(device)
     optimiser = torch.optim.Adam(net.parameters(), lr=params.lr)
     loss_fn = loss_function(target_all, n_classes, params)
     history = []
+    best_loss, best_state, best_epoch = np.inf, None, -1
     for epoch in progress(range(params.epochs), desc=f"classify seed {seed}", total=params.epochs):
         net.train()
         t0 = time.perf_counter()
@@ -359,13 +384,46 @@ def train_conv1d(
             optimiser.step()
             total += float(loss.detach()) * len(batch)
             count += len(batch)
+        val_loss = np.nan
+        if validation is not None:
+            val_loss = _mean_loss(net, data, val_positions, val_targets, offsets, loss_fn, params)
+            if val_loss < best_loss:
+                best_loss, best_epoch = val_loss, epoch
+                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
         history.append(
             {
                 "seed": seed,
                 "epoch": epoch,
                 "loss": total / max(count, 1),
+                "val_loss": val_loss,
                 "seconds": time.perf_counter() - t0,
             }
         )
         logger.debug("seed %d epoch %d loss %.4f", seed, epoch, history[-1]["loss"])
+        if validation is not None and epoch - best_epoch >= patience:
+            logger.info(
+                "seed %d: validation loss not lower for %d epochs; stopping at epoch %d and "
+                "keeping epoch %d",
+                seed,
+                patience,
+                epoch,
+                best_epoch,
+            )
+            break
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    kept = best_epoch if validation is not None else len(history) - 1
+    for row in history:
+        row["best"] = row["epoch"] == kept
     return Conv1DClassifier(net.cpu(), normaliser, params, n_classes, history)
+
+
+@torch.no_grad()
+def _mean_loss(net, data, positions, targets, offsets, loss_fn, params, batch_size=1024) -> float:
+    """The loss over the given window positions, in evaluation mode (no dropout)."""
+    net.eval()
+    total = 0.0
+    for s in range(0, len(positions), batch_size):
+        logits = net(data.gather(positions[s : s + batch_size], offsets))
+        total += float(loss_fn(logits, targets[s : s + batch_size])) * len(logits)
+    return total / len(positions)

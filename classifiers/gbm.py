@@ -225,6 +225,11 @@ def class_weights(y: np.ndarray, n_classes: int) -> np.ndarray:
     return w
 
 
+def _log_loss(clf: GBMClassifier, x: np.ndarray, y: np.ndarray) -> float:
+    p = clf._proba(x)
+    return float(-np.mean(np.log(np.clip(p[np.arange(len(y)), y], 1e-12, None))))
+
+
 def train_gbm(
     features: Sequence[np.ndarray],
     targets: Sequence[np.ndarray],
@@ -232,6 +237,8 @@ def train_gbm(
     params: GBMParams | None = None,
     *,
     seed: int = 42,
+    validation: Sequence[np.ndarray] | None = None,
+    patience: int = 10,
 ) -> GBMClassifier:
     """Train the classifier on the frames of the given (train) videos.
 
@@ -249,10 +256,18 @@ def train_gbm(
         Which of every ``train_stride`` labelled frames are trained on (``seed mod stride``),
         and scikit-learn's random state.
 
+    validation
+        Per video, ``(n_i,)`` class indices of held-out validation frames of the same videos
+        (-1 elsewhere; :func:`classifiers.validation.split_validation`): boosting then stops
+        once the validation loss has not improved for ``patience`` iterations.
+    patience
+        Iterations without a lower validation loss before boosting stops.
+
     Returns
     -------
     GBMClassifier
-        With ``history``: one dict (seed, epoch 0, loss: mean train log-loss, seconds).
+        With ``history``: one dict (seed, epoch: the number of iterations kept, loss: mean
+        train log-loss, val_loss (NaN without validation), best, seconds).
     """
     from sklearn.ensemble import HistGradientBoostingClassifier
 
@@ -260,32 +275,51 @@ def train_gbm(
     if len(features) != len(targets) or not features:
         raise ValueError("features and targets must be non-empty lists of the same length")
     n_inputs = features[0].shape[1]
-    xs, ys = [], []
+    xs, ys, xv, yv = [], [], [], []
     for i, (f, t) in enumerate(zip(features, targets, strict=True)):
         if f.ndim != 2 or f.shape[1] != n_inputs:
             raise ValueError(f"video {i}: features must be (n, {n_inputs}), got {f.shape}")
         if t.ndim != 1 or len(t) != len(f) or t.max(initial=-1) >= n_classes:
             raise ValueError(f"video {i}: targets must be ({len(f)},) class indices < {n_classes}")
         keep = np.flatnonzero(t >= 0)[seed % params.train_stride :: params.train_stride]
-        rows = window_features(f, params.windows)[keep]
-        xs.append(rows)
+        described = window_features(f, params.windows)
+        xs.append(described[keep])
         ys.append(t[keep])
+        if validation is not None:
+            v = np.asarray(validation[i])
+            held = np.flatnonzero(v >= 0)
+            xv.append(described[held])
+            yv.append(v[held])
     x, y = np.concatenate(xs), np.concatenate(ys).astype(np.int64)
     if len(np.unique(y)) < 2:
         raise ValueError(
             f"gbm needs at least two behaviours among the train frames, got {np.unique(y).tolist()}"
         )
-    weights = class_weights(y, n_classes)[y] if params.class_weight == "balanced" else None
+    balanced = params.class_weight == "balanced"
+    weights = class_weights(y, n_classes)[y] if balanced else None
+    val: dict = {}
+    if validation is not None:
+        x_val, y_val = np.concatenate(xv), np.concatenate(yv).astype(np.int64)
+        unseen = sorted(set(np.unique(y_val).tolist()) - set(np.unique(y).tolist()))
+        keep_val = ~np.isin(y_val, unseen)  # the trees cannot score a class they never saw
+        x_val, y_val = x_val[keep_val], y_val[keep_val]
+        if len(y_val) == 0:
+            raise ValueError("the validation share holds no frame of a trained behaviour")
+        val = {"X_val": x_val, "y_val": y_val}
+        if balanced:
+            val["sample_weight_val"] = class_weights(y, n_classes)[y_val]
     t0 = time.perf_counter()
     model = HistGradientBoostingClassifier(
         max_iter=params.max_iter,
         learning_rate=params.learning_rate,
         max_leaf_nodes=params.max_leaf_nodes,
         l2_regularization=params.l2_regularization,
-        early_stopping=False,
+        early_stopping=validation is not None,
+        n_iter_no_change=patience,
+        scoring="loss",
         random_state=seed,
     )
-    model.fit(x, y, sample_weight=weights)
+    model.fit(x, y, sample_weight=weights, **val)
     trees = [[_tree_arrays(p.nodes) for p in it] for it in model._predictors]
     clf = GBMClassifier(
         params,
@@ -295,10 +329,16 @@ def train_gbm(
         np.asarray(model._baseline_prediction, np.float64).ravel(),
         [[{f: v.numpy() for f, v in t.items()} for t in it] for it in trees],
     )
-    p = clf._proba(x)
-    loss = float(-np.mean(np.log(np.clip(p[np.arange(len(y)), y], 1e-12, None))))
+    loss = _log_loss(clf, x, y)
     clf.history.append(
-        {"seed": seed, "epoch": 0, "loss": loss, "seconds": time.perf_counter() - t0}
+        {
+            "seed": seed,
+            "epoch": len(trees),
+            "loss": loss,
+            "val_loss": _log_loss(clf, val["X_val"], val["y_val"]) if val else np.nan,
+            "best": True,
+            "seconds": time.perf_counter() - t0,
+        }
     )
     logger.info(
         "gbm seed %d: %d frames x %d inputs, %d trees in %.1f s, train log-loss %.4f",

@@ -11,7 +11,12 @@ Outputs (``<workdir>/classify/``):
 
 * ``<video>.parquet``: video_id, frame int32, seed int32 and one float32 probability column
   per behaviour (named after the behaviour; ``other`` included), one row per frame and seed;
-* ``history.parquet``: seed, epoch, loss (mean train cross-entropy), seconds;
+* ``history.parquet``: seed, epoch, loss (mean train cross-entropy), val_loss (on the
+  validation share; NaN without one), best (the epoch whose weights were kept), seconds;
+* ``thresholds.parquet`` (with a validation share, single-label): seed, behaviour, threshold,
+  validation_f1: per-behaviour decision thresholds chosen on the validation share
+  (:func:`classifiers.validation.choose_thresholds`), which ``evaluate`` applies for the F1,
+  the bouts and the ethogram;
 * ``models.pt``: ``{"behaviours", "features", "classifier", "models": {seed: state}}`` (the
   classifier's ``state()``), enough to apply the classifiers to new videos; it loads with
   ``torch.load(..., weights_only=True)``.
@@ -48,7 +53,17 @@ HISTORY_SCHEMA = pa.schema(
         ("seed", pa.int32()),
         ("epoch", pa.int32()),
         ("loss", pa.float64()),
+        ("val_loss", pa.float64()),
+        ("best", pa.bool_()),
         ("seconds", pa.float64()),
+    ]
+)
+THRESHOLDS_SCHEMA = pa.schema(
+    [
+        ("seed", pa.int32()),
+        ("behaviour", pa.string()),
+        ("threshold", pa.float64()),
+        ("validation_f1", pa.float64()),
     ]
 )
 
@@ -83,6 +98,14 @@ class ClassifyConfig:
     gbm_train_stride
         Train on every n-th labelled frame; seed s starts at frame ``s mod n``, so the seeds
         see different frames.
+    validation
+        Share of the labelled train frames held out, by whole blocks cut at bout boundaries
+        with a guard of one classifier window (:mod:`classifiers.validation`), for early
+        stopping (conv1d: the epoch with the lowest validation loss is kept; gbm: boosting
+        stops after 10 iterations without improvement) and per-behaviour decision thresholds.
+        Each seed draws its own blocks. 0: none (the papers' protocol). Single-label only.
+    patience
+        conv1d epochs without a lower validation loss before training stops.
     features
         ``"all"`` feature columns, or a list of column-name prefixes to keep
         (e.g. ``["speed", "dist"]``).
@@ -105,6 +128,8 @@ class ClassifyConfig:
     gbm_learning_rate: float = 0.1
     gbm_leaf_nodes: int = 31
     gbm_train_stride: int = 2
+    validation: float = 0.0
+    patience: int = 3
     features: Literal["all"] | tuple[str, ...] = "all"
 
     def balanced(self) -> bool:
@@ -145,6 +170,12 @@ class ClassifyConfig:
 
     def validate(self) -> None:
         """Check the chosen classifier's settings when the project loads."""
+        if not 0 <= self.validation < 1:
+            raise ValueError(f"validation: must be in [0, 1), got {self.validation}")
+        if self.validation and self.multilabel:
+            raise ValueError("validation: a validation share is for single-label behaviours")
+        if self.patience < 1:
+            raise ValueError(f"patience: must be >= 1, got {self.patience}")
         if self.classifier == "gbm":
             if self.multilabel:
                 raise ValueError("multilabel: is for classifier: conv1d only")
@@ -165,10 +196,17 @@ STAGE = Stage(
     artifacts=(
         Artifact("", CLASSIFY_SCHEMA, per_video=True, extra_columns=pa.float32()),
         Artifact("history", HISTORY_SCHEMA, per_video=False),
+        Artifact("thresholds", THRESHOLDS_SCHEMA, per_video=False, optional=True),
         Artifact("models", None, per_video=False, filename="models.pt"),
     ),
     run="stages.classify:run",
-    code=("stages.classify", "classifiers.conv1d", "classifiers.gbm", "evaluation.metrics"),
+    code=(
+        "stages.classify",
+        "classifiers.conv1d",
+        "classifiers.gbm",
+        "classifiers.validation",
+        "evaluation.metrics",
+    ),
     inputs=_inputs,
     description="behaviour classifier (1D-conv or boosted trees): per-frame probabilities",
 )
@@ -244,16 +282,26 @@ def _contiguous(frames: np.ndarray, values: np.ndarray, source: str):
 
 
 def _trainer(cfg: ClassifyConfig):
-    """``fit(features, targets, n_classes, seed, device)`` for the configured classifier."""
+    """``fit(features, targets, n_classes, seed, device, validation)`` and the window guard."""
     if cfg.classifier == "gbm":
         from classifiers.gbm import train_gbm
 
         gbm = cfg.gbm_params()
-        return lambda x, y, c, seed, _device: train_gbm(x, y, c, gbm, seed=seed)
+
+        def fit_gbm(x, y, c, seed, _device, validation):
+            return train_gbm(x, y, c, gbm, seed=seed, validation=validation)
+
+        return fit_gbm, gbm.margin
     from classifiers.conv1d import train_conv1d
 
     conv = cfg.conv1d_params()
-    return lambda x, y, c, seed, device: train_conv1d(x, y, c, conv, seed=seed, device=device)
+
+    def fit_conv1d(x, y, c, seed, device, validation):
+        return train_conv1d(
+            x, y, c, conv, seed=seed, device=device, validation=validation, patience=cfg.patience
+        )
+
+    return fit_conv1d, conv.window
 
 
 def run(ctx) -> None:
@@ -261,11 +309,11 @@ def run(ctx) -> None:
     import pandas as pd
     import torch
 
-    from evaluation.metrics import behaviour_vocabulary, labels_to_targets
+    from evaluation.metrics import OTHER, behaviour_vocabulary, labels_to_targets
     from pipeline.store import atomic_path
 
     cfg = ctx.config
-    fit = _trainer(cfg)
+    fit, guard = _trainer(cfg)
     if not cfg.seeds:
         raise ValueError(f"{ctx.project.path}: stages.classify.seeds: give at least one seed")
 
@@ -289,8 +337,8 @@ def run(ctx) -> None:
     if clash:
         raise ValueError(f"behaviour names {clash} are reserved column names of the classify table")
 
-    train_x, train_y = [], []
-    for v, full, values, rows, _, labels in videos:
+    train_x, train_y, train_index = [], [], []
+    for i, (v, full, values, rows, _, labels) in enumerate(videos):
         if v.split != "train":
             continue
         if labels is None:
@@ -305,6 +353,7 @@ def run(ctx) -> None:
             y[gap] = -1  # frames without features are not trained on
         train_x.append(values)
         train_y.append(y)
+        train_index.append(i)
     if not train_x:
         raise ValueError(
             f"{ctx.project.path}: classify needs labels for at least one train video "
@@ -329,15 +378,36 @@ def run(ctx) -> None:
         list(cfg.seeds),
     )
 
+    from classifiers.validation import choose_thresholds, split_validation
+
     preds: list[list[np.ndarray]] = [[] for _ in videos]
-    history, models = [], {}
+    history, models, thresholds = [], {}, []
+    other = behaviours.index(OTHER) if OTHER in behaviours else None
     for seed in cfg.seeds:
-        clf = fit(train_x, train_y, len(behaviours), int(seed), ctx.device)
+        fit_y, val = train_y, None
+        if cfg.validation:
+            fit_y, val = split_validation(train_y, cfg.validation, guard, int(seed))
+        clf = fit(train_x, fit_y, len(behaviours), int(seed), ctx.device, val)
         history.extend(clf.history)
         models[int(seed)] = clf.state()
         probs = clf.predict_proba([values for _, _, values, *_ in videos], device=ctx.device)
         for i, p in enumerate(probs):
             preds[i].append(p[videos[i][3]])
+        if val is not None:
+            held = [v >= 0 for v in val]
+            y_val = np.concatenate([v[h] for v, h in zip(val, held, strict=True)])
+            p_val = np.concatenate([probs[j][h] for j, h in zip(train_index, held, strict=True)])
+            cut, f1 = choose_thresholds(y_val, p_val, other)
+            models[int(seed)]["thresholds"] = cut.tolist()
+            thresholds += [
+                (int(seed), b, float(cut[c]), float(f1[c])) for c, b in enumerate(behaviours)
+            ]
+            logger.info(
+                "classify seed %s: %d validation frames; thresholds %s",
+                seed,
+                len(y_val),
+                {b: round(float(cut[c]), 3) for c, b in enumerate(behaviours) if c != other},
+            )
 
     for i, (v, _, _, _, frames, _) in enumerate(videos):
         n = len(frames)
@@ -352,6 +422,11 @@ def run(ctx) -> None:
         ctx.write_table("", pa.table(table), v.id)
 
     ctx.write_table("history", pd.DataFrame(history))
+    if thresholds:
+        ctx.write_table(
+            "thresholds",
+            pd.DataFrame(thresholds, columns=["seed", "behaviour", "threshold", "validation_f1"]),
+        )
     path = ctx.path("models")
     with atomic_path(path) as tmp:
         torch.save(
@@ -372,6 +447,8 @@ def run(ctx) -> None:
             "n_train_frames": n_train,
             "classifier": cfg.classifier,
             "class_weight": "balanced" if cfg.balanced() else "none",
+            "validation": cfg.validation,
+            "epochs_kept": {int(h["seed"]): int(h["epoch"]) for h in history if h["best"]},
             "seconds_per_epoch": float(np.mean(epoch_s)),
         }
     )

@@ -156,7 +156,10 @@ def test_classify_stage_writes_contract_tables(tmp_path):
         np.testing.assert_allclose(df[behaviours].sum(axis=1), 1.0, rtol=1e-5)
         tables[vid] = df
     hist = pq.read_table(out / "history.parquet").to_pandas()
-    assert len(hist) == 2 * 4 and set(hist.columns) == {"seed", "epoch", "loss", "seconds"}
+    assert len(hist) == 2 * 4
+    assert set(hist.columns) == {"seed", "epoch", "loss", "val_loss", "best", "seconds"}
+    assert hist["val_loss"].isna().all() and hist.groupby("seed").best.sum().tolist() == [1, 1]
+    assert not (out / "thresholds.parquet").exists()  # no validation share
     assert (hist.groupby("seed").loss.last() < hist.groupby("seed").loss.first()).all()
 
     # held-out video: the wiring (features -> windows -> labels -> columns) is right
@@ -168,7 +171,7 @@ def test_classify_stage_writes_contract_tables(tmp_path):
     assert ap["up"] > 0.8 and ap["down"] > 0.8, ap
 
     # the saved models reproduce the written probabilities
-    blob = torch.load(out / "models.pt", weights_only=False)
+    blob = torch.load(out / "models.pt", weights_only=True)
     assert blob["behaviours"] == behaviours and blob["features"] == [
         "speed_a",
         "speed_b",
@@ -277,3 +280,24 @@ def test_classifier_settings_are_checked_when_the_project_loads(tmp_path, settin
     path = write_toy_project(tmp_path, n=50, classify={**SMALL, **settings})
     with pytest.raises(ProjectError, match=message):
         load_project(path, stages=[TOY_FEATURES, CLASSIFY])
+
+
+def test_a_validation_share_stops_early_and_chooses_thresholds(tmp_path):
+    settings = {**SMALL, "epochs": 12, "validation": 0.25, "patience": 2}
+    path = write_toy_project(tmp_path, classify=settings)
+    run_stages(path, [TOY_FEATURES, CLASSIFY])
+    out = tmp_path / "work" / "classify"
+    hist = pd.read_parquet(out / "history.parquet")
+    assert hist["val_loss"].notna().all()
+    manifest = yaml.safe_load((out / "manifest.json").read_text())
+    kept = manifest["info"]["epochs_kept"]
+    for seed, rows in hist.groupby("seed"):
+        best = rows[rows.best]
+        assert len(best) == 1 and best.val_loss.iloc[0] == rows.val_loss.min()
+        assert kept[str(seed)] == int(best.epoch.iloc[0])
+    th = pd.read_parquet(out / "thresholds.parquet")
+    assert sorted(th.seed.unique()) == [1, 2] and set(th.behaviour) == {"down", "up", "other"}
+    chosen = th[th.behaviour != "other"]
+    assert chosen.threshold.between(0, 1).all() and (chosen.validation_f1 > 0.5).all(), th
+    blob = torch.load(out / "models.pt", weights_only=True)
+    assert len(blob["models"][1]["thresholds"]) == 3
