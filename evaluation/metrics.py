@@ -6,8 +6,9 @@ Definitions (the README quotes them):
   ground truth ``y == b`` against the predicted probability of ``b`` over all scored frames.
 * **MAP**: the mean of the AP of every behaviour other than ``other`` (the CalMS21 protocol).
 * **F1** of behaviour ``b``: the prediction of a frame is the argmax of its probabilities
-  (multi-class) or every behaviour with probability >= 0.5 (multi-label);
-  ``F1 = 2 TP / (2 TP + FP + FN)``.  **Macro F1**: the mean F1 over behaviours other than
+  (multi-class) or every behaviour with probability >= 0.5 (multi-label), unless the caller
+  gives its own hard predictions (e.g. per-behaviour thresholds chosen on a validation share,
+  and a minimum bout length: :mod:`stages.evaluate`); ``F1 = 2 TP / (2 TP + FP + FN)``.  **Macro F1**: the mean F1 over behaviours other than
   ``other``.
 * Over seeds: the mean and the sample standard deviation (``ddof=1``; NaN for one seed).
 
@@ -205,9 +206,16 @@ def predict_labels(probs: np.ndarray, *, multilabel: bool = False) -> np.ndarray
 
 
 def f1_scores(
-    y_true: np.ndarray, probs: np.ndarray, behaviours: Sequence[str], *, multilabel: bool = False
+    y_true: np.ndarray,
+    probs: np.ndarray,
+    behaviours: Sequence[str],
+    *,
+    multilabel: bool = False,
+    pred: np.ndarray | None = None,
 ) -> dict[str, float]:
     """Per-behaviour F1 of the hard predictions (argmax, or >= 0.5 when ``multilabel``).
+
+    ``pred``: the hard predictions (class indices) to score instead.
 
     Returns
     -------
@@ -216,7 +224,9 @@ def f1_scores(
     """
     probs = _check(y_true, probs, behaviours)
     truth = _binary_truth(y_true, len(behaviours)).astype(bool)
-    pred = _binary_truth(predict_labels(probs, multilabel=multilabel), len(behaviours)).astype(bool)
+    if pred is None:
+        pred = predict_labels(probs, multilabel=multilabel)
+    pred = _binary_truth(pred, len(behaviours)).astype(bool)
     out: dict[str, float] = {}
     for c, name in enumerate(behaviours):
         t, p = truth[:, c], pred[:, c]
@@ -284,6 +294,7 @@ def score_seeds(
     multilabel: bool = False,
     other: str = OTHER,
     prefix: str = "",
+    decisions: Mapping[int, np.ndarray] | None = None,
 ) -> pd.DataFrame:
     """All classification metrics of several seeds as rows of the ``metrics.parquet`` contract.
 
@@ -306,6 +317,8 @@ def score_seeds(
         Background behaviour, excluded from MAP and macro F1.
     prefix
         Prepended to every metric name (e.g. ``"gt_keypoints/"`` for a comparison run).
+    decisions
+        seed -> ``(n,)`` hard predictions that the F1 scores instead of the argmax.
 
     Returns
     -------
@@ -333,7 +346,8 @@ def score_seeds(
         warnings.simplefilter("ignore", UndefinedMetricWarning)
         for seed, probs in probs_by_seed.items():
             ap = average_precision(y_true, probs, behaviours)
-            f1 = f1_scores(y_true, probs, behaviours, multilabel=multilabel)
+            pred = None if decisions is None else decisions[seed]
+            f1 = f1_scores(y_true, probs, behaviours, multilabel=multilabel, pred=pred)
             for b in behaviours:
                 add("AP", b, int(seed), ap[b])
                 add("F1", b, int(seed), f1[b])

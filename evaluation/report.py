@@ -67,6 +67,10 @@ class ReportData:
         B-KinD-multi), shown side by side.
     notes
         Free-text lines shown at the top (e.g. what was missing and therefore skipped).
+    bout_scores
+        Bout-level scores of ``figure_seed`` (:func:`evaluation.bouts.bout_scores`).
+    decision
+        How the hard predictions behind F1, bouts and ethograms were made, in words.
     """
 
     title: str = "bkind-multi evaluation"
@@ -80,6 +84,8 @@ class ReportData:
     history: pd.DataFrame | None = None
     comparison: Mapping[str, pd.DataFrame] = field(default_factory=dict)
     notes: Sequence[str] = ()
+    bout_scores: pd.DataFrame | None = None
+    decision: str = "the most probable behaviour (argmax)"
 
 
 def _e(text: object) -> str:
@@ -250,6 +256,27 @@ def loss_figure(history: pd.DataFrame) -> bytes:
     return _png(fig)
 
 
+def _bouts_section(scores: pd.DataFrame, seed_note: str) -> str:
+    rows = [
+        [
+            _e(r.behaviour),
+            str(int(r.true_bouts)),
+            str(int(r.found)),
+            str(int(r.missed)),
+            str(int(r.predicted_bouts)),
+            str(int(r["false"])),
+            _fmt(r.F1),
+        ]
+        for _, r in scores.iterrows()
+    ]
+    return (
+        f"<h3>Bouts{seed_note}</h3><p>A true bout is found when at least half of its frames are "
+        "predicted as its behaviour; a predicted bout is false when less than half of it is. "
+        "All bouts of every video are in <code>bouts.csv</code>.</p>"
+        + _table(["behaviour", "true", "found", "missed", "predicted", "false", "bout F1"], rows)
+    )
+
+
 def _classification_section(m: pd.DataFrame, behaviours: Sequence[str]) -> str:
     names = list(behaviours) or list(
         dict.fromkeys(m.loc[m["metric"] == "AP", "behaviour"].dropna())
@@ -262,6 +289,9 @@ def _classification_section(m: pd.DataFrame, behaviours: Sequence[str]) -> str:
                 _e(b),
                 _pm(_value(m, "AP_mean", b), _value(m, "AP_std", b)),
                 _pm(_value(m, "F1_mean", b), _value(m, "F1_std", b)),
+                _pm(_value(m, "bout_F1_mean", b), _value(m, "bout_F1_std", b))
+                if b != OTHER
+                else "",
                 "(not in MAP)" if b == OTHER else "",
             ]
         )
@@ -271,7 +301,7 @@ def _classification_section(m: pd.DataFrame, behaviours: Sequence[str]) -> str:
         f"<b>{_pm(_value(m, 'F1_macro_mean'), _value(m, 'F1_macro_std'))}</b> "
         f"(mean &plusmn; std over {n_seeds} seed{'s' if n_seeds != 1 else ''}, test split)</p>"
     )
-    return summary + _table(["behaviour", "AP", "F1 (argmax)", ""], rows)
+    return summary + _table(["behaviour", "AP", "F1 (frames)", "bout F1", ""], rows)
 
 
 def _regression_names(m: pd.DataFrame) -> list[str]:
@@ -357,8 +387,12 @@ def render_report(data: ReportData) -> tuple[str, dict[str, bytes]]:
         parts.append("<h2>Comparison</h2>" + comparison_table(data.comparison))
     if m is not None and (m["metric"] == "MAP").any():
         parts.append(
-            "<h2>Behaviour classification</h2>" + _classification_section(m, data.behaviours)
+            "<h2>Behaviour classification</h2>"
+            + _classification_section(m, data.behaviours)
+            + f"<p>Hard predictions (F1, bouts, ethogram): {_e(data.decision)}.</p>"
         )
+    if data.bout_scores is not None and len(data.bout_scores):
+        parts.append(_bouts_section(data.bout_scores, seed_note))
     if data.pr_curves:
         figures["pr_curves"] = pr_figure(data.pr_curves)
         parts.append(

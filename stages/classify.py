@@ -13,8 +13,8 @@ Outputs (``<workdir>/classify/``):
   per behaviour (named after the behaviour; ``other`` included), one row per frame and seed;
 * ``history.parquet``: seed, epoch, loss (mean train cross-entropy), val_loss (on the
   validation share; NaN without one), best (the epoch whose weights were kept), seconds;
-* ``thresholds.parquet`` (with a validation share, single-label): seed, behaviour, threshold,
-  validation_f1: per-behaviour decision thresholds chosen on the validation share
+* ``thresholds.parquet``: seed, behaviour, threshold, validation_f1: per-behaviour decision
+  thresholds chosen on the validation share (no rows without one)
   (:func:`classifiers.validation.choose_thresholds`), which ``evaluate`` applies for the F1,
   the bouts and the ethogram;
 * ``models.pt``: ``{"behaviours", "features", "classifier", "models": {seed: state}}`` (the
@@ -196,7 +196,7 @@ STAGE = Stage(
     artifacts=(
         Artifact("", CLASSIFY_SCHEMA, per_video=True, extra_columns=pa.float32()),
         Artifact("history", HISTORY_SCHEMA, per_video=False),
-        Artifact("thresholds", THRESHOLDS_SCHEMA, per_video=False, optional=True),
+        Artifact("thresholds", THRESHOLDS_SCHEMA, per_video=False),
         Artifact("models", None, per_video=False, filename="models.pt"),
     ),
     run="stages.classify:run",
@@ -422,11 +422,11 @@ def run(ctx) -> None:
         ctx.write_table("", pa.table(table), v.id)
 
     ctx.write_table("history", pd.DataFrame(history))
-    if thresholds:
-        ctx.write_table(
-            "thresholds",
-            pd.DataFrame(thresholds, columns=["seed", "behaviour", "threshold", "validation_f1"]),
-        )
+    # Always written (empty without a validation share), so no earlier run's thresholds linger.
+    ctx.write_table(
+        "thresholds",
+        pd.DataFrame(thresholds, columns=["seed", "behaviour", "threshold", "validation_f1"]),
+    )
     path = ctx.path("models")
     with atomic_path(path) as tmp:
         torch.save(

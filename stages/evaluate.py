@@ -18,7 +18,12 @@ Whatever is missing is skipped and said so in the report (and the log), never sc
 Outputs (``<workdir>/evaluate/``): ``metrics.parquet`` (split, metric, behaviour, seed,
 value; see :func:`evaluation.metrics.score_seeds` and
 :meth:`evaluation.regression.RegressionResult.as_rows` for the metric names),
-``report.html`` (self-contained) and ``figures/<name>.png``.
+``report.html`` (self-contained), ``figures/<name>.png``, and ``bouts.parquet`` /
+``bouts.csv`` (video_id, behaviour, start, stop (one past the last frame), mean_probability:
+the bouts of every video's post-processed predictions of the first seed, as BORIS and SimBA
+users import them; empty without predictions). Bout-level scores (``bout_F1`` per behaviour
+and ``bout_F1_macro``, with mean and std over seeds; :mod:`evaluation.bouts`) are rows of
+``metrics.parquet``.
 """
 
 from __future__ import annotations
@@ -45,6 +50,17 @@ METRICS_SCHEMA = pa.schema(
 )
 
 
+BOUTS_SCHEMA = pa.schema(
+    [
+        ("video_id", pa.string()),
+        ("behaviour", pa.string()),
+        ("start", pa.int64()),
+        ("stop", pa.int64()),
+        ("mean_probability", pa.float64()),
+    ]
+)
+
+
 @dataclass(frozen=True)
 class EvaluateConfig:
     """Settings of the ``evaluate`` stage.
@@ -55,6 +71,12 @@ class EvaluateConfig:
         Run the keypoint regression when the project has ground-truth keypoints.
     stills
         Number of test frames drawn with their discovered keypoints in the report.
+    smooth
+        Average the behaviour probabilities over this many frames (centred) before anything
+        is scored or drawn; 1: as predicted.
+    min_bout
+        After the per-frame decision, a bout shorter than this many frames takes the
+        behaviour of the bout before it (single-label); 1: none.
     title
         Title of the report (default: the project file's name).
     keypoints
@@ -74,7 +96,16 @@ class EvaluateConfig:
     keypoints: bool = True
     match_agents: bool = True
     stills: int = 4
+    smooth: int = 1
+    min_bout: int = 1
     title: str | None = None
+
+    def validate(self) -> None:
+        """Window lengths are frame counts."""
+        if self.smooth < 1 or self.min_bout < 1:
+            raise ValueError(
+                f"smooth and min_bout must be >= 1 frame, got {self.smooth}, {self.min_bout}"
+            )
 
 
 def _inputs(project: Project, video: VideoSpec) -> list[Path]:
@@ -101,10 +132,14 @@ STAGE = Stage(
     artifacts=(
         Artifact("metrics", METRICS_SCHEMA, per_video=False),
         Artifact("report", None, per_video=False, filename="report.html"),
+        Artifact("bouts", BOUTS_SCHEMA, per_video=False),
+        Artifact("bouts_csv", None, per_video=False, filename="bouts.csv"),
     ),
     run="stages.evaluate:run",
     code=(
         "stages.evaluate",
+        "classifiers.validation",
+        "evaluation.bouts",
         "evaluation.metrics",
         "evaluation.regression",
         "evaluation.report",
@@ -117,31 +152,61 @@ STAGE = Stage(
 AGENT_COLORS = ((230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180))
 
 
-def _classification(ctx, notes: list[str]):
-    """Metric rows and figure data of the classifier on the labelled test videos."""
+def _thresholds(ctx, behaviours: list[str]) -> dict[int, object]:
+    """seed -> per-behaviour thresholds chosen by classify on its validation share (or {})."""
     import numpy as np
 
-    from evaluation.metrics import confusion, labels_to_targets, pr_curve, score_seeds
+    df = ctx.read_frame("classify", "thresholds")
+    out = {}
+    for seed, g in df.groupby("seed"):
+        by_name = dict(zip(g["behaviour"], g["threshold"], strict=True))
+        if set(by_name) != set(behaviours):
+            raise ValueError(
+                f"{ctx.upstream_path('classify', 'thresholds')}: behaviours differ from the "
+                "classify tables' (re-run classify)"
+            )
+        out[int(seed)] = np.array([by_name[b] for b in behaviours])
+    return out
+
+
+def _classification(ctx, notes: list[str]):
+    """Metric rows, figure data and bouts of the classifier's predictions.
+
+    Every video's predictions are post-processed (``smooth``; then, single-label, the
+    classify stage's validation thresholds and ``min_bout``) and cut into bouts; the labelled
+    test videos are scored.
+    """
+    import numpy as np
+    import pandas as pd
+
+    from classifiers.validation import decide
+    from evaluation.bouts import BOUT_COLUMNS, bout_scores, bouts_frame, drop_short_bouts, smooth
+    from evaluation.metrics import (
+        OTHER,
+        confusion,
+        labels_to_targets,
+        mean_std,
+        metrics_frame,
+        pr_curve,
+        score_seeds,
+    )
     from evaluation.report import Ethogram
     from pipeline.config import stage_config
     from stages.classify import RESERVED, read_labels
     from stages.classify import STAGE as CLASSIFY
 
+    cfg = ctx.config
     multilabel = stage_config(ctx.project, CLASSIFY).multilabel
-    behaviours, seeds = None, None
-    truth, probs, ethograms = [], {}, []
+    behaviours, seeds, thresholds, other = None, None, {}, None
+    truth, probs, decisions, ethograms, bouts = [], {}, {}, [], []
     for v in ctx.videos:
-        if v.split != "test":
-            continue
-        labels = read_labels(v)
-        if labels is None:
-            notes.append(f"test video {v.id} has no labels: its predictions are not scored")
-            continue
         df = ctx.read_frame("classify", "", v.id)
         beh = [c for c in df.columns if c not in RESERVED]
         s = sorted(int(x) for x in df["seed"].unique())
         if behaviours is None:
             behaviours, seeds = beh, s
+            other = behaviours.index(OTHER) if OTHER in behaviours else None
+            thresholds = {} if multilabel else _thresholds(ctx, behaviours)
         elif beh != behaviours or s != seeds:
             raise ValueError(
                 f"{ctx.upstream_path('classify', '', v.id)}: behaviours or seeds differ from "
@@ -149,34 +214,97 @@ def _classification(ctx, notes: list[str]):
             )
         by_seed = {k: g.sort_values("frame") for k, g in df.groupby("seed")}
         frames = by_seed[seeds[0]]["frame"].to_numpy()
+        post, hard = {}, {}
+        for k in seeds:
+            if not np.array_equal(by_seed[k]["frame"].to_numpy(), frames):
+                raise ValueError(f"classify table of {v.id}: seeds cover different frames")
+            post[k] = smooth(by_seed[k][behaviours].to_numpy(np.float64), cfg.smooth)
+            if not multilabel:
+                hard[k] = drop_short_bouts(decide(post[k], thresholds.get(k), other), cfg.min_bout)
+        if not multilabel:
+            bouts.append(bouts_frame(v.id, frames, hard[seeds[0]], post[seeds[0]], behaviours))
+        if v.split != "test":
+            continue
+        labels = read_labels(v)
+        if labels is None:
+            notes.append(f"test video {v.id} has no labels: its predictions are not scored")
+            continue
         y = labels_to_targets(
             labels, frames, behaviours, multilabel=multilabel, source=str(v.labels)
         )
         truth.append(y)
         for k in seeds:
-            if not np.array_equal(by_seed[k]["frame"].to_numpy(), frames):
-                raise ValueError(f"classify table of {v.id}: seeds cover different frames")
-            probs.setdefault(k, []).append(by_seed[k][behaviours].to_numpy(np.float64))
-        pred = by_seed[seeds[0]][behaviours].to_numpy().argmax(axis=1)
+            probs.setdefault(k, []).append(post[k])
+            if not multilabel:
+                decisions.setdefault(k, []).append(hard[k])
+        pred = hard[seeds[0]] if not multilabel else post[seeds[0]].argmax(axis=1)
         ethograms.append(Ethogram(v.id, frames, y.argmax(axis=1) if multilabel else y, pred))
+    bouts_df = (
+        pd.concat(bouts, ignore_index=True) if bouts else pd.DataFrame(columns=list(BOUT_COLUMNS))
+    )
     if not truth:
         notes.append("no test video has labels: behaviour classification is not scored")
-        return [], {}
+        return [], {}, bouts_df
     y_all = np.concatenate(truth)
     p_all = {k: np.concatenate(p) for k, p in probs.items()}
-    rows = score_seeds(y_all, p_all, behaviours, split="test", multilabel=multilabel)
+    d_all = {k: np.concatenate(d) for k, d in decisions.items()} or None
+    rows = score_seeds(
+        y_all, p_all, behaviours, split="test", multilabel=multilabel, decisions=d_all
+    )
+    figures: dict = {}
+    if not multilabel:
+        bout_rows, per_seed = [], {}
+        for k in seeds:
+            scores = bout_scores(list(zip(truth, decisions[k], strict=True)), behaviours, OTHER)
+            if k == seeds[0]:
+                figures["bout_scores"] = scores
+            for b, f1 in zip(scores["behaviour"], scores["F1"], strict=True):
+                bout_rows.append(("test", "bout_F1", b, k, float(f1)))
+                per_seed.setdefault(b, []).append(float(f1))
+            macro = scores["F1"].dropna()
+            value = float(macro.mean()) if len(macro) else float("nan")
+            bout_rows.append(("test", "bout_F1_macro", None, k, value))
+            per_seed.setdefault(None, []).append(value)
+        for b, values in per_seed.items():
+            mean, std = mean_std(values)
+            name = "bout_F1_macro" if b is None else "bout_F1"
+            bout_rows += [
+                ("test", f"{name}_mean", b, None, mean),
+                ("test", f"{name}_std", b, None, std),
+            ]
+        rows = pd.concat([rows, metrics_frame(bout_rows)], ignore_index=True)
     first = p_all[seeds[0]]
-    figures = {
-        "behaviours": behaviours,
-        "figure_seed": seeds[0],
-        "pr_curves": {
-            b: c for b in behaviours if (c := pr_curve(y_all, first, behaviours, b)) is not None
-        },
-        "confusion": confusion(y_all, first, behaviours),
-        "ethograms": ethograms,
-    }
+    figures.update(
+        {
+            "behaviours": behaviours,
+            "figure_seed": seeds[0],
+            "pr_curves": {
+                b: c for b in behaviours if (c := pr_curve(y_all, first, behaviours, b)) is not None
+            },
+            "confusion": confusion(y_all, first, behaviours),
+            "ethograms": ethograms,
+            "decision": _decision_text(cfg, bool(thresholds), multilabel),
+        }
+    )
     logger.info("evaluate: %d labelled test frames, seeds %s", len(y_all), seeds)
-    return rows, figures
+    return rows, figures, bouts_df
+
+
+def _decision_text(cfg, thresholds: bool, multilabel: bool) -> str:
+    """How the hard predictions (F1, bouts, ethogram) were made, in words for the report."""
+    if multilabel:
+        parts = ["every behaviour with probability >= 0.5"]
+    elif thresholds:
+        parts = [
+            "the behaviour furthest above its threshold (chosen on classify's validation share)"
+        ]
+    else:
+        parts = ["the most probable behaviour (argmax)"]
+    if cfg.smooth > 1:
+        parts.insert(0, f"probabilities averaged over {cfg.smooth} frames")
+    if cfg.min_bout > 1 and not multilabel:
+        parts.append(f"bouts shorter than {cfg.min_bout} frames merged into the bout before")
+    return "; ".join(parts)
 
 
 def _frame_size(v: VideoSpec) -> tuple[int, int]:
@@ -418,6 +546,31 @@ def _stills(ctx, n: int) -> list[tuple[str, object]]:
     return out
 
 
+def _write_bouts(ctx, bouts) -> None:
+    """``bouts.parquet`` and the same rows as ``bouts.csv`` (empty without predictions)."""
+    import pandas as pd
+
+    from evaluation.bouts import BOUT_COLUMNS
+    from pipeline.store import atomic_path
+
+    if bouts is None:
+        bouts = pd.DataFrame(columns=list(BOUT_COLUMNS))
+    bouts = bouts.astype(
+        {
+            "video_id": str,
+            "behaviour": str,
+            "start": "int64",
+            "stop": "int64",
+            "mean_probability": "float64",
+        }
+    )
+    ctx.write_table("bouts", bouts)
+    path = ctx.path("bouts_csv")
+    with atomic_path(path) as tmp:
+        bouts.to_csv(tmp, index=False)
+    ctx.record_file(path)
+
+
 def run(ctx) -> None:
     """Score what the project allows and write ``metrics.parquet`` and ``report.html``."""
     import pandas as pd
@@ -428,10 +581,11 @@ def run(ctx) -> None:
     cfg = ctx.config
     notes: list[str] = []
     if any(v.labels is not None for v in ctx.project.videos):
-        cls_rows, figures = _classification(ctx, notes)
+        cls_rows, figures, bouts = _classification(ctx, notes)
     else:
         notes.append("no video has behaviour labels: classification is not run or scored")
-        cls_rows, figures = [], {}
+        cls_rows, figures, bouts = [], {}, None
+    _write_bouts(ctx, bouts)
     reg_rows = _regression(ctx, notes) if cfg.regression else []
     parts = [df for df in (metrics_frame(cls_rows), metrics_frame(reg_rows)) if len(df)]
     metrics = metrics_frame(pd.concat(parts, ignore_index=True) if parts else [])

@@ -159,7 +159,7 @@ def test_classify_stage_writes_contract_tables(tmp_path):
     assert len(hist) == 2 * 4
     assert set(hist.columns) == {"seed", "epoch", "loss", "val_loss", "best", "seconds"}
     assert hist["val_loss"].isna().all() and hist.groupby("seed").best.sum().tolist() == [1, 1]
-    assert not (out / "thresholds.parquet").exists()  # no validation share
+    assert len(pd.read_parquet(out / "thresholds.parquet")) == 0  # no validation share
     assert (hist.groupby("seed").loss.last() < hist.groupby("seed").loss.first()).all()
 
     # held-out video: the wiring (features -> windows -> labels -> columns) is right

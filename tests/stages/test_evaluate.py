@@ -228,6 +228,45 @@ def test_evaluate_scores_classifier_and_regression(tmp_path):
     manifest = yaml.safe_load((out / "manifest.json").read_text())
     assert manifest["info"]["MAP_mean"] == pytest.approx(value("MAP_mean"))
 
+    # Bouts of every video (first seed), as a table and as CSV, and bout-level scores.
+    bouts = pd.read_parquet(out / "bouts.parquet")
+    pd.testing.assert_frame_equal(pd.read_csv(out / "bouts.csv"), bouts, check_dtype=False)
+    assert set(bouts.video_id) == {"v0", "v1", "v2"} and "other" not in set(bouts.behaviour)
+    assert (bouts.stop > bouts.start).all() and bouts.mean_probability.between(0, 1).all()
+    assert sorted(m[m.metric == "bout_F1"].seed.unique()) == [1, 2]
+    assert 0 <= value("bout_F1_macro_mean") <= 1
+    assert "Bouts (seed 1)" in page and "the most probable behaviour (argmax)" in page
+
+
+def test_post_processing_and_thresholds_change_the_decisions_not_the_ranking(tmp_path):
+    torch.set_num_threads(1)
+    path = project(tmp_path, gt=False)
+    run_stages(path, STAGES)
+    out = tmp_path / "work" / "evaluate"
+
+    def read():
+        m = pd.read_parquet(out / "metrics.parquet")
+        pick = lambda metric: m[(m.metric == metric) & (m.seed == 1)].set_index("behaviour").value  # noqa: E731
+        return pick("AP"), pick("F1"), pd.read_parquet(out / "bouts.parquet")
+
+    ap, f1, bouts = read()
+    data = yaml.safe_load(path.read_text())
+    data["stages"]["evaluate"]["min_bout"] = 40  # longer than any toy bout: few remain
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    run_stages(path, STAGES)  # evaluate alone re-runs
+    ap2, f1_2, bouts2 = read()
+    pd.testing.assert_series_equal(ap2, ap)  # the probabilities are unchanged
+    assert not np.allclose(f1_2.to_numpy(), f1.to_numpy(), equal_nan=True)
+    assert len(bouts2) < len(bouts) and ((bouts2.stop - bouts2.start) >= 40).all()
+    assert "bouts shorter than 40 frames" in (out / "report.html").read_text()
+
+    data["stages"]["evaluate"]["min_bout"] = 1
+    data["stages"]["classify"]["validation"] = 0.25
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    run_stages(path, STAGES)  # classify chooses thresholds; evaluate applies them
+    assert len(pd.read_parquet(tmp_path / "work" / "classify" / "thresholds.parquet")) == 2 * 3
+    assert "(chosen on classify" in (out / "report.html").read_text()
+
 
 @pytest.mark.parametrize("match", [True, False])
 def test_gt_agents_are_matched_to_each_videos_mask_slots(tmp_path, match):
