@@ -50,10 +50,10 @@ class GBMParams:
         copies of each other; a stride of 2 halves the cost and loses little).
     """
 
-    windows: tuple[int, ...] = (4, 16, 48)
-    max_iter: int = 150
+    windows: tuple[int, ...] = (8, 32)
+    max_iter: int = 100
     learning_rate: float = 0.1
-    max_leaf_nodes: int = 31
+    max_leaf_nodes: int = 15
     l2_regularization: float = 1.0
     class_weight: str = "balanced"
     train_stride: int = 2

@@ -123,10 +123,10 @@ class ClassifyConfig:
     multilabel: bool = False
     classifier: Literal["conv1d", "gbm"] = "conv1d"
     class_weight: Literal["auto", "balanced", "none"] = "auto"
-    gbm_windows: tuple[int, ...] = (4, 16, 48)
-    gbm_iterations: int = 150
+    gbm_windows: tuple[int, ...] = (8, 32)
+    gbm_iterations: int = 100
     gbm_learning_rate: float = 0.1
-    gbm_leaf_nodes: int = 31
+    gbm_leaf_nodes: int = 15
     gbm_train_stride: int = 2
     validation: float = 0.0
     patience: int = 3
