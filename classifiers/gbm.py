@@ -10,6 +10,12 @@ one tree per behaviour and boosting iteration, with balanced class weights by de
 behaviour counts as much as a common one) and a fixed number of iterations (its own early
 stopping would validate on frames that neighbour the training frames).
 
+Each windowed feature is quantised to at most 255 quantile bins of the train frames by this
+module (:func:`fit_edges`, :func:`quantise`) before scikit-learn sees it: scikit-learn then
+keeps those bins as they are, where with sample weights (the class balance) its own binning
+computes a weighted percentile per bin and feature in Python, minutes for a few thousand
+features. The same edges quantise the features at prediction.
+
 The fitted trees are exported to plain arrays (:meth:`GBMClassifier.state`), so a saved
 classifier loads with ``torch.load(..., weights_only=True)``, needs no pickle, and predicts
 with the same code that wrote the run's predictions. Prediction computes the windowed
@@ -20,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
@@ -31,6 +38,7 @@ logger = logging.getLogger(__name__)
 #: Fields of a tree node that prediction needs (from scikit-learn's predictor records).
 NODE_FIELDS = ("value", "feature_idx", "num_threshold", "missing_go_to_left", "left", "right")
 CHUNK = 4096  # frames of windowed features held at once when predicting
+MAX_BINS = 255  # scikit-learn's largest number of bins for non-missing values
 
 
 @dataclass(frozen=True)
@@ -114,6 +122,29 @@ def window_features(x: np.ndarray, windows: Sequence[int], rows: slice | None = 
     return np.concatenate(blocks, axis=1)
 
 
+def fit_edges(x: np.ndarray, max_bins: int = MAX_BINS) -> np.ndarray:
+    """Quantile bin edges ``(F, max_bins - 1)`` of each column of ``x`` (NaN ignored).
+
+    Repeated edges (a column with few distinct values) are kept; :func:`quantise` then
+    simply never uses the empty bins. A column without finite values gets +inf edges.
+    """
+    q = np.linspace(0, 100, max_bins + 1)[1:-1]
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns
+        edges = np.nanpercentile(x.astype(np.float64), q, axis=0).T
+    return np.where(np.isnan(edges), np.inf, edges)
+
+
+def quantise(x: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Bin indices (float32; NaN stays NaN) of ``x`` under per-column ``edges``."""
+    out = np.empty(x.shape, np.float32)
+    for j in range(x.shape[1]):
+        col = x[:, j]
+        out[:, j] = np.searchsorted(edges[j], col, side="right")
+        out[np.isnan(col), j] = np.nan
+    return out
+
+
 def _tree_arrays(nodes: np.ndarray) -> dict[str, torch.Tensor]:
     return {f: torch.from_numpy(np.ascontiguousarray(nodes[f])) for f in NODE_FIELDS}
 
@@ -146,6 +177,7 @@ class GBMClassifier:
     classes: list[int]  # behaviour index of each score column (behaviours seen in training)
     baseline: np.ndarray  # (len(classes),) or (1,) raw score before the first tree
     trees: list[list[dict[str, np.ndarray]]]  # [iteration][score column]
+    edges: np.ndarray  # (windowed features, MAX_BINS - 1) quantisation edges
     history: list[dict] = field(default_factory=list)
 
     def _proba(self, feats: np.ndarray) -> np.ndarray:
@@ -179,7 +211,7 @@ class GBMClassifier:
                 e = min(s + CHUNK, len(x))
                 lo, hi = max(0, s - m), min(len(x), e + m)
                 feats = window_features(x[lo:hi], self.params.windows, slice(s - lo, e - lo))
-                parts.append(self._proba(feats))
+                parts.append(self._proba(quantise(feats, self.edges)))
             out.append(
                 np.concatenate(parts) if parts else np.zeros((0, self.n_classes), np.float32)
             )
@@ -196,6 +228,7 @@ class GBMClassifier:
             "n_inputs": self.n_inputs,
             "classes": list(self.classes),
             "baseline": torch.from_numpy(np.asarray(self.baseline, np.float64)),
+            "edges": torch.from_numpy(np.asarray(self.edges, np.float64)),
             "trees": [
                 [{f: torch.as_tensor(t[f]) for f in NODE_FIELDS} for t in it] for it in self.trees
             ],
@@ -213,6 +246,7 @@ class GBMClassifier:
             [int(c) for c in state["classes"]],
             state["baseline"].numpy(),
             trees,
+            state["edges"].numpy(),
         )
 
 
@@ -291,6 +325,8 @@ def train_gbm(
             xv.append(described[held])
             yv.append(v[held])
     x, y = np.concatenate(xs), np.concatenate(ys).astype(np.int64)
+    edges = fit_edges(x)
+    x = quantise(x, edges)
     if len(np.unique(y)) < 2:
         raise ValueError(
             f"gbm needs at least two behaviours among the train frames, got {np.unique(y).tolist()}"
@@ -299,7 +335,7 @@ def train_gbm(
     weights = class_weights(y, n_classes)[y] if balanced else None
     val: dict = {}
     if validation is not None:
-        x_val, y_val = np.concatenate(xv), np.concatenate(yv).astype(np.int64)
+        x_val, y_val = quantise(np.concatenate(xv), edges), np.concatenate(yv).astype(np.int64)
         unseen = sorted(set(np.unique(y_val).tolist()) - set(np.unique(y).tolist()))
         keep_val = ~np.isin(y_val, unseen)  # the trees cannot score a class they never saw
         x_val, y_val = x_val[keep_val], y_val[keep_val]
@@ -328,6 +364,7 @@ def train_gbm(
         [int(c) for c in model.classes_],
         np.asarray(model._baseline_prediction, np.float64).ravel(),
         [[{f: v.numpy() for f, v in t.items()} for t in it] for it in trees],
+        edges,
     )
     loss = _log_loss(clf, x, y)
     clf.history.append(
