@@ -136,6 +136,15 @@ def keypoint_matrix(
     if columns is None:
         columns = sorted({(a, k) for _, a, k in wide.columns}, key=lambda c: (str(c[0]), str(c[1])))
     columns = [tuple(c) for c in columns]
+    # A repeated or agent-less column is a caller's bug (it once made the design matrix hold
+    # each keypoint once per frame): refuse it rather than fit on it.
+    seen: set[tuple] = set()
+    for c in columns:
+        if pd.isna(c[0]) or pd.isna(c[1]):
+            raise ValueError(f"{source}: input column {c} has no agent or keypoint (NaN)")
+        if c in seen:
+            raise ValueError(f"{source}: input column {c} appears twice")
+        seen.add(c)
     order = [(coord, a, k) for a, k in columns for coord in ("x", "y")]
     wide = wide.reindex(index=np.asarray(frames), columns=pd.MultiIndex.from_tuples(order))
     return wide.to_numpy(dtype=np.float64, copy=True), columns

@@ -200,6 +200,7 @@ def _read_gt(v: VideoSpec):
 def _regression(ctx, notes: list[str]) -> list[tuple]:
     """Metric rows of the keypoint regression from each input set."""
     import numpy as np
+    import pandas as pd
 
     from evaluation.regression import (
         keypoint_matrix,
@@ -255,11 +256,19 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
     heat = {v.id: ctx.read_frame("heatmaps", "", v.id) for v in gt_videos} if use_kp else {}
     for vid, table in heat.items():
         if vid in renumber:
-            heat[vid] = table.assign(agent=table["agent"].map(renumber[vid]))
+            # Only mask slots are renumbered: agent 0 (the whole frame, ``masking: none``) is no
+            # slot and stays agent 0.
+            slots = table["agent"].map(renumber[vid])
+            heat[vid] = table.assign(
+                agent=slots.fillna(table["agent"]).astype(table["agent"].dtype)
+            )
 
     def pairs(tables):
-        found = {(a, k) for t in tables for a, k in zip(t["agent"], t["keypoint"], strict=True)}
-        return sorted(found, key=lambda c: (str(c[0]), str(c[1])))
+        # Distinct (agent, keypoint) pairs through pandas, so each is one input column.
+        found = pd.concat([t[["agent", "keypoint"]] for t in tables]).drop_duplicates()
+        return sorted(
+            map(tuple, found.itertuples(index=False)), key=lambda c: (str(c[0]), str(c[1]))
+        )
 
     gt_cols = pairs(gts.values())
     kp_cols = pairs(heat.values()) if use_kp else []

@@ -310,3 +310,57 @@ def test_evaluate_without_ground_truth_says_what_it_skipped(tmp_path):
     assert "test video v2 has no labels" in page
     assert "keypoint regression needs ground-truth keypoints" in page
     assert "Discovered keypoints" in page  # stills need no ground truth
+
+
+def fake_heatmaps_whole_frame(ctx) -> None:
+    """``masking: none``: the six keypoints of both animals belong to agent 0, the frame."""
+    rng = np.random.default_rng(zlib.crc32(ctx.video.id.encode()) + 2)
+    parts = body(ctx.video.id)
+    rows = []
+    for f in range(N):
+        for k, (a, part) in enumerate((a, p) for a in (0, 1) for p in ("nose", "tail", "centre")):
+            x, y = parts[part][f, a] + rng.normal(scale=0.3, size=2)
+            rows.append((ctx.video.id, f, 0, k, x, y))
+    df = pd.DataFrame(rows, columns=["video_id", "frame", "agent", "keypoint", "x", "y"])
+    ctx.write_table("", df, ctx.video.id)
+
+
+def test_whole_frame_keypoints_keep_agent_0_and_each_input_column_once(tmp_path, monkeypatch):
+    """B-KinD's agent 0 is not a mask slot: renumbering the slots must leave it alone.
+
+    It used to become NaN, and as NaN != NaN every row added a ``(nan, k)`` column: the design
+    matrix held each keypoint column once per row (thousands of copies).
+    """
+    import evaluation.regression as regression
+
+    torch.set_num_threads(1)
+    shapes = {}
+    fit = regression.keypoint_regression
+
+    def spy(x_train, y_train, x_test, y_test, size_test, parts, name="keypoints"):
+        shapes[name] = (x_train.shape, x_test.shape)
+        return fit(x_train, y_train, x_test, y_test, size_test, parts, name=name)
+
+    monkeypatch.setattr(regression, "keypoint_regression", spy)
+    stages = [
+        *STAGES[:2],
+        _stage("heatmaps", "fake_heatmaps_whole_frame", (Artifact("", HEAT),)),
+        *STAGES[3:],
+    ]
+    run_stages(project(tmp_path), stages)
+    # 6 keypoints of agent 0, x and y each: 12 columns, one per (agent, keypoint, coordinate)
+    assert shapes["keypoints"] == ((2 * N, 12), (N, 12))
+    assert shapes["keypoints+centroid"] == ((2 * N, 16), (N, 16))
+    m = read_table(tmp_path / "work" / "evaluate" / "metrics.parquet").to_pandas()
+    kp = m[(m.metric == "pct_mse/keypoints") & m.behaviour.isna()].value.item()
+    assert kp < 0.01
+
+
+def test_keypoint_matrix_refuses_a_repeated_or_missing_column():
+    from evaluation.regression import keypoint_matrix
+
+    pts = pd.DataFrame({"frame": [0, 0], "agent": [0, 0], "keypoint": [0, 1], "x": 1.0, "y": 2.0})
+    with pytest.raises(ValueError, match=r"input column \(0, 1\) appears twice"):
+        keypoint_matrix(pts, np.arange(1), (10, 10), columns=[(0, 0), (0, 1), (0, 1)])
+    with pytest.raises(ValueError, match="has no agent or keypoint"):
+        keypoint_matrix(pts, np.arange(1), (10, 10), columns=[(0, 0), (np.nan, 1)])
