@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
+import traceback
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("pipeline.cli.demo", "run every stage on an embedded synthetic dataset"),
@@ -31,12 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Self-supervised per-animal keypoints and behaviour classification.",
     )
     parser.add_argument("--version", action="version", version=f"bkind-multi {__version__}")
-    parser.add_argument(
-        "-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)"
-    )
-    parser.add_argument(
-        "-q", "--quiet", action="store_true", help="only warnings and errors, no bars"
-    )
+    _add_log_options(parser, "")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         try:
@@ -47,8 +44,30 @@ def build_parser() -> argparse.ArgumentParser:
             raise
         p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip())
         mod.add_arguments(p)
+        _add_log_options(p, "_after")
         p.set_defaults(_module=mod)
     return parser
+
+
+def _add_log_options(parser: argparse.ArgumentParser, suffix: str) -> None:
+    # The same -v/-q before and after the command (``bkind -q run P`` = ``bkind run P -q``).
+    # After it they go to their own destinations: a sub-parser's values would otherwise
+    # replace, not add to, the ones given before the command.
+    parser.add_argument(
+        "-v",
+        "--verbose",
+        dest=f"verbose{suffix}",
+        action="count",
+        default=0,
+        help="more logging (-vv: debug)",
+    )
+    parser.add_argument(
+        "-q",
+        "--quiet",
+        dest=f"quiet{suffix}",
+        action="store_true",
+        help="only warnings and errors, no bars",
+    )
 
 
 def setup_logging(verbose: int, quiet: bool) -> None:
@@ -67,27 +86,48 @@ def setup_logging(verbose: int, quiet: bool) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``bkind`` console script."""
+    """Entry point of the ``bkind`` console script.
+
+    Exit codes: 0 success; 1 an error in the input or request (:class:`~pipeline.errors.
+    BkindError`, or a file that does not exist), shown as one line ``bkind: error: ...``
+    (``-vv`` adds the traceback); 2 a usage error; 70 (:data:`~pipeline.errors.EXIT_BUG`) any
+    other exception, which is a bug: its traceback is shown, then one line that says so; 130
+    interrupted; 141 the reader of the output went away (``bkind status P.yaml | head -1``).
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
-    setup_logging(args.verbose, args.quiet)
-    from pipeline.config import ProjectError
-    from pipeline.runner import RunError
-    from pipeline.store import ArtifactError
+    setup_logging(args.verbose + args.verbose_after, args.quiet or args.quiet_after)
+    from pipeline.errors import EXIT_BUG, BkindError
 
     try:
-        return int(args._module.run(args) or 0)
-    except (ProjectError, RunError, ArtifactError, FileNotFoundError, ValueError) as exc:
+        code = int(args._module.run(args) or 0)
+        # Flush here, not at interpreter exit, so a closed pipe is handled below.
+        sys.stdout.flush()
+        return code
+    except (BkindError, FileNotFoundError, PermissionError) as exc:
         # A user error: one clear line on stderr, no traceback (-vv shows it).
         logging.getLogger("bkind").debug("traceback", exc_info=True)
         print(f"bkind: error: {exc}", file=sys.stderr)
-        return 1
+        return getattr(exc, "exit_code", 1)
+    except BrokenPipeError:
+        # The reader (head, less) has what it wanted. Point stdout at /dev/null so that the
+        # interpreter's own flush at exit does not fail again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except KeyboardInterrupt:
         print("bkind: interrupted; finished artifacts are kept, the rest is stale", file=sys.stderr)
         return 130
+    except Exception as exc:
+        traceback.print_exc()
+        print(
+            f"bkind: internal error: {type(exc).__name__}: {exc} (a bug in bkind-multi, not in "
+            "your input: please report it with the traceback above)",
+            file=sys.stderr,
+        )
+        return EXIT_BUG
     finally:
         from pipeline.distributed import shutdown
 

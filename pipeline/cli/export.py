@@ -94,15 +94,10 @@ def export_video(project, video, fmt: str, out_dir: Path, stages=None) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     from pipeline.config import load_project
-    from pipeline.formats import FormatError
 
     project = load_project(args.project)
     videos = [project.video(args.video)] if args.video else list(project.videos)
-    try:
-        for v in videos:
-            path = export_video(project, v, args.format, Path(args.out))
-            print(f"{v.id}: {path}")
-    except (FormatError, ImportError, OSError) as exc:
-        log.error("%s", exc)
-        return 1
+    for v in videos:
+        path = export_video(project, v, args.format, Path(args.out))
+        print(f"{v.id}: {path}")
     return 0

@@ -15,9 +15,6 @@ project.yaml adds (or replaces) the imported videos and keeps the rest.
 from __future__ import annotations
 
 import argparse
-import logging
-
-log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -90,47 +87,42 @@ def _check_options(args: argparse.Namespace) -> str | None:
 
 def run(args: argparse.Namespace) -> int:
     from pipeline.config import load_project
-    from pipeline.formats import FormatError
+    from pipeline.errors import UsageError
 
     problem = _check_options(args)
     if problem:
-        log.error("%s", problem)
-        return 2
-    try:
-        if args.format == "calms21":
-            from pipeline.formats.calms21 import import_calms21
+        raise UsageError(problem)
+    if args.format == "calms21":
+        from pipeline.formats.calms21 import import_calms21
 
-            path = import_calms21(args.src, args.out, args.videos, args.skip_missing_videos)
-        elif args.format == "flyvsfly":
-            from pipeline.formats.flyvsfly import import_flyvsfly
+        path = import_calms21(args.src, args.out, args.videos, args.skip_missing_videos)
+    elif args.format == "flyvsfly":
+        from pipeline.formats.flyvsfly import import_flyvsfly
 
-            path = import_flyvsfly(args.src, args.out, args.split, args.skip_missing_videos)
-        elif args.format == "sleap":
-            from pipeline.formats.sleap import import_sleap
+        path = import_flyvsfly(args.src, args.out, args.split, args.skip_missing_videos)
+    elif args.format == "sleap":
+        from pipeline.formats.sleap import import_sleap
 
-            path = import_sleap(
-                args.src,
-                args.video,
-                args.out,
-                args.video_id,
-                args.split or "train",
-                args.agents,
-                test_fraction=args.test_fraction,
-            )
-        else:
-            from pipeline.formats.dlc import import_dlc
+        path = import_sleap(
+            args.src,
+            args.video,
+            args.out,
+            args.video_id,
+            args.split or "train",
+            args.agents,
+            test_fraction=args.test_fraction,
+        )
+    else:
+        from pipeline.formats.dlc import import_dlc
 
-            path = import_dlc(
-                args.src,
-                args.video,
-                args.out,
-                args.video_id,
-                args.split or "train",
-                test_fraction=args.test_fraction,
-            )
-    except (FormatError, ImportError) as exc:
-        log.error("%s", exc)
-        return 1
+        path = import_dlc(
+            args.src,
+            args.video,
+            args.out,
+            args.video_id,
+            args.split or "train",
+            test_fraction=args.test_fraction,
+        )
     project = load_project(path)
     splits = {s: len(project.split(s)) for s in ("train", "test")}
     print(

@@ -16,6 +16,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from pipeline.errors import UsageError
+
 log = logging.getLogger(__name__)
 
 
@@ -55,7 +57,7 @@ def render_script(
 ) -> str:
     """The text of the sbatch array script (see the module docstring)."""
     if shards < 1:
-        raise ValueError(f"--shards: must be >= 1, got {shards}")
+        raise UsageError(f"--shards: must be >= 1, got {shards}")
     logs = workdir / "slurm" / "logs"
     array = f"0-{shards - 1}" + (f"%{max_parallel}" if max_parallel else "")
     lines = [

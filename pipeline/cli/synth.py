@@ -77,9 +77,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import logging
-
     from evaluation.synth import SynthConfig, SynthConfigError, make_dataset
+    from pipeline.errors import UsageError
 
     width, height = args.size
     try:
@@ -100,8 +99,7 @@ def run(args: argparse.Namespace) -> int:
             noise=args.noise,
         )
     except SynthConfigError as exc:
-        logging.getLogger("bkind").error("%s", exc)
-        return 2
+        raise UsageError(str(exc)) from exc
     path = make_dataset(args.out, cfg)
     print(path)
     return 0

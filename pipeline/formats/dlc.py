@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.errors import MissingDependencyError
 from pipeline.formats import FormatError, Pose, import_pose, require_file
 from pipeline.store import atomic_path
 
@@ -53,7 +54,7 @@ def _read_frame(path: Path):
         try:
             import tables  # noqa: F401
         except ImportError as exc:
-            raise ImportError(TABLES_MISSING) from exc
+            raise MissingDependencyError(TABLES_MISSING) from exc
         try:
             return pd.read_hdf(path)
         except (ValueError, KeyError, OSError, TypeError) as exc:
@@ -170,7 +171,7 @@ def write_dlc(path: str | Path, pose: Pose, scorer: str = SCORER) -> Path:
         try:
             import tables  # noqa: F401
         except ImportError as exc:
-            raise ImportError(TABLES_MISSING) from exc
+            raise MissingDependencyError(TABLES_MISSING) from exc
         with atomic_path(path) as tmp:
             df.to_hdf(tmp, key=H5_KEY, format="table", mode="w")
     else:

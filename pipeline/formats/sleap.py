@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.errors import MissingDependencyError
 from pipeline.formats import FormatError, Pose, import_pose, require_file
 from pipeline.store import atomic_path
 
@@ -126,7 +127,7 @@ def read_slp(path: str | Path) -> Pose:
     try:
         import sleap_io as sio
     except ImportError as exc:
-        raise ImportError(SLEAP_IO_MISSING) from exc
+        raise MissingDependencyError(SLEAP_IO_MISSING) from exc
     try:
         labels = sio.load_slp(str(path), open_videos=False)
     except (OSError, KeyError, ValueError) as exc:

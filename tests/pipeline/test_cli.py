@@ -1,7 +1,10 @@
 import subprocess
 import sys
+from pathlib import Path
 
 from pipeline.cli import build_parser, main
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_help_lists_commands_without_heavy_imports():
@@ -19,3 +22,65 @@ def test_bad_project_is_a_clear_error_not_a_traceback(tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"{bad}: videos: expected a non-empty list" in err
     assert "Traceback" not in err
+
+
+def test_log_options_are_accepted_after_the_command_too(toy_project, capsys):
+    args = build_parser().parse_args(["-v", "status", str(toy_project), "-v", "-q"])
+    assert (args.verbose + args.verbose_after, args.quiet or args.quiet_after) == (2, True)
+    assert main(["status", str(toy_project), "-q"]) == 0
+    assert main(["run", str(toy_project), "--dry-run", "-vv"]) == 0
+    assert "would run segment" in capsys.readouterr().out
+
+
+def test_status_into_a_closed_pipe_ends_quietly(toy_project):
+    """``bkind status P.yaml | head -1``: the reader goes away before bkind writes."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline", "status", str(toy_project)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    proc.stdout.close()  # nobody reads: every write fails with EPIPE
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
+
+
+def test_every_command_reports_errors_in_one_format(tmp_path, capsys):
+    missing = tmp_path / "nowhere.slp"
+    argv = ["import", "sleap", str(missing), "--video", str(tmp_path), "--out", str(tmp_path / "p")]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert err == f"bkind: error: {missing}: SLEAP file does not exist\n"
+    assert main(["import", "sleap", str(missing), "--out", str(tmp_path / "p")]) == 2
+    assert capsys.readouterr().err == "bkind: error: bkind import sleap: --video is required\n"
+    assert main(["export", str(tmp_path / "none.yaml"), "--format", "dlc-csv", "--out", "x"]) == 1
+    assert capsys.readouterr().err.startswith("bkind: error: ")
+
+
+def test_a_bug_shows_its_traceback_and_exit_code_70(toy_project, capsys, monkeypatch):
+    """A ValueError from deep inside is a bug, not bad input: it is not shown as one."""
+    from pipeline.errors import EXIT_BUG, BkindError
+    from pipeline.runner import Runner
+
+    def broken(self):
+        raise ValueError("an internal invariant broke")
+
+    monkeypatch.setattr(Runner, "status_table", broken)
+    assert main(["status", str(toy_project)]) == EXIT_BUG == 70
+    err = capsys.readouterr().err
+    assert "Traceback (most recent call last)" in err and "in broken" in err
+    assert (
+        err.rstrip()
+        .splitlines()[-1]
+        .startswith(
+            "bkind: internal error: ValueError: an internal invariant broke (a bug in bkind-multi"
+        )
+    )
+
+    def user_error(self):
+        raise BkindError(f"{toy_project}: something the user can fix")
+
+    monkeypatch.setattr(Runner, "status_table", user_error)
+    assert main(["status", str(toy_project)]) == 1
+    assert capsys.readouterr().err == f"bkind: error: {toy_project}: something the user can fix\n"
