@@ -14,8 +14,10 @@ as header rows, each starting with its level name::
 
 Reading ``.h5`` needs PyTables (``pip install tables``, the ``dlc`` extra); the ``.csv`` needs
 nothing more than pandas. The row index is the frame number for analysis outputs; for labelled
-data (``CollectedData_*``) it is the image path (or a MultiIndex of its parts), and the frame is
-the last run of digits of the file name (``img0042.png`` -> 42).
+data (``CollectedData_*``) it is the image path, or (DeepLabCut >= 2.2, in both the ``.h5`` and
+the ``.csv``, where the header cells above them are empty) three index columns
+``labeled-data, <video>, <image name>``; the frame is the last run of digits of the image name
+(``img0042.png`` -> 42).
 
 Individuals are agents 1..N in column order. The ``single`` individual of multi-animal
 projects (body parts that exist once per video, not per animal) is not an animal and is left
@@ -62,7 +64,13 @@ def _read_frame(path: Path):
     if path.suffix.lower() == ".csv":
         with open(path, newline="") as fh:
             reader = csv.reader(fh)
-            first = [(next(reader, None) or [""])[0].strip().lower() for _ in range(4)]
+            rows = [next(reader, None) or [""] for _ in range(4)]
+        first = [r[0].strip().lower() for r in rows]
+        # DeepLabCut >= 2.2 labelled data has three index columns (labeled-data, video, image
+        # name): their header cells are empty after the level name.
+        n_index = 1
+        while n_index < len(rows[0]) and not rows[0][n_index].strip():
+            n_index += 1
         n_header = 0
         while n_header < len(first) and first[n_header] in LEVELS:
             n_header += 1
@@ -72,7 +80,7 @@ def _read_frame(path: Path):
                 f"found first cells {first}"
             )
         try:
-            return pd.read_csv(path, header=list(range(n_header)), index_col=0)
+            return pd.read_csv(path, header=list(range(n_header)), index_col=list(range(n_index)))
         except (ValueError, pd.errors.ParserError) as exc:
             raise FormatError(f"{path}: unreadable DeepLabCut csv ({exc})") from exc
     raise FormatError(f"{path}: expected a DeepLabCut .h5 or .csv file")

@@ -165,3 +165,30 @@ def test_exported_dlc_header_parses_in_sleap_io(tmp_path):
     labels = sio.load_dlc(str(write_dlc(tmp_path / "out.csv", _pose())))
     assert [t.name for t in labels.tracks] == ["agent1", "agent2"]
     assert labels.skeletons[0].node_names == ["kp0", "kp1", "kp2"]
+
+
+@pytest.mark.parametrize("individuals", [("mouse1", "mouse2"), None])
+def test_collected_data_csv_with_three_index_columns(tmp_path, individuals):
+    """DeepLabCut >= 2.2 labelled data: index columns labeled-data, video, image name."""
+    bodyparts = ("snout", "tailbase")
+    cols = [(i, b) for i in (individuals or ("",)) for b in bodyparts]
+    head = [
+        ["scorer", "", ""] + ["John"] * 2 * len(cols),
+        *([["individuals", "", ""] + [i for i, _ in cols for _ in "xy"]] if individuals else []),
+        ["bodyparts", "", ""] + [b for _, b in cols for _ in "xy"],
+        ["coords", "", ""] + ["x", "y"] * len(cols),
+    ]
+    values = np.arange(2 * 2 * len(cols), dtype=float).reshape(2, -1) + 0.5
+    values[1, 0] = np.nan  # a point the labeller skipped
+    body = [
+        ["labeled-data", "clip1", name, *("" if np.isnan(v) else repr(float(v)) for v in row)]
+        for name, row in zip(("img0010.png", "img0003.png"), values, strict=True)
+    ]
+    path = tmp_path / "CollectedData_John.csv"
+    path.write_text("\n".join(",".join(r) for r in head + body) + "\n")
+    pose = read_dlc(path)
+    assert pose.frames.tolist() == [3, 10]
+    assert pose.keypoint_names == list(bodyparts)
+    assert pose.agent_names == (list(individuals) if individuals else ["animal"])
+    np.testing.assert_allclose(pose.xy[1].reshape(-1), values[0])  # frame 10
+    assert np.isnan(pose.xy[0, 0, 0, 0]) and pose.xy[0, 0, 0, 1] == values[1, 1]
