@@ -12,8 +12,8 @@ as header rows, each starting with its level name::
     coords,x,y,likelihood,...
     0,412.3,220.1,0.98,...
 
-Reading ``.h5`` needs PyTables (``pip install tables``, the ``dlc`` extra); the ``.csv`` needs
-nothing more than pandas. The row index is the frame number for analysis outputs; for labelled
+The ``.h5`` files are read and written with PyTables (``tables``, a dependency of bkind-multi);
+the ``.csv`` needs nothing more than pandas. The row index is the frame number for analysis outputs; for labelled
 data (``CollectedData_*``) it is the image path, or (DeepLabCut >= 2.2, in both the ``.h5`` and
 the ``.csv``, where the header cells above them are empty) three index columns
 ``labeled-data, <video>, <image name>``; the frame is the last run of digits of the image name
@@ -40,8 +40,9 @@ from pipeline.store import atomic_path
 log = logging.getLogger(__name__)
 
 TABLES_MISSING = (
-    "reading or writing DeepLabCut .h5 files needs PyTables: pip install 'bkind-multi[dlc]' "
-    "(or pip install tables); DeepLabCut's .csv output can be used instead"
+    "reading or writing DeepLabCut .h5 files needs PyTables, a dependency of bkind-multi that "
+    "this environment lacks: pip install tables (or reinstall: pip install -e .); "
+    "or use the .csv format (dlc-csv) instead"
 )
 LEVELS = ("scorer", "individuals", "bodyparts", "coords")
 SCORER = "bkind-multi"

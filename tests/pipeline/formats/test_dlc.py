@@ -192,3 +192,25 @@ def test_collected_data_csv_with_three_index_columns(tmp_path, individuals):
     assert pose.agent_names == (list(individuals) if individuals else ["animal"])
     np.testing.assert_allclose(pose.xy[1].reshape(-1), values[0])  # frame 10
     assert np.isnan(pose.xy[0, 0, 0, 0]) and pose.xy[0, 0, 0, 1] == values[1, 1]
+
+
+def test_dlc_h5_needs_nothing_beyond_the_readme_install(tmp_path, monkeypatch, capsys):
+    """The README installs ``pip install -e .``; its first export example is ``dlc-h5``."""
+    import re
+    import sys
+    import tomllib
+    from pathlib import Path
+
+    from pipeline.errors import MissingDependencyError
+    from pipeline.formats.dlc import TABLES_MISSING
+
+    root = Path(__file__).resolve().parents[3]
+    deps = tomllib.loads((root / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert any(re.match(r"tables\b", d) for d in deps), deps
+    assert "pip install -e ." in (root / "README.md").read_text()
+    # A broken installation without PyTables says how to repair it, with the README's words.
+    assert "pip install tables" in TABLES_MISSING and "[dlc]" not in TABLES_MISSING
+    monkeypatch.setitem(sys.modules, "tables", None)  # import tables -> ImportError
+    pose = Pose(np.zeros((2, 1, 1, 2)), ["nose"], ["mouse1"])
+    with pytest.raises(MissingDependencyError, match="PyTables"):
+        write_dlc(tmp_path / "x.h5", pose)
