@@ -181,16 +181,70 @@ class Pose:
         )
 
 
-def pose_from_table(table: Any, video_id: str | None = None) -> Pose:
+LIKELIHOOD_TOLERANCE = 0.1
+"""The exported likelihood's tolerance, as a fraction of the animal's body length."""
+
+
+def export_likelihood(
+    var_x: np.ndarray,
+    var_y: np.ndarray,
+    cov_xy: np.ndarray,
+    body_length: float,
+    tolerance: float = LIKELIHOOD_TOLERANCE,
+) -> np.ndarray:
+    """The likelihood written into DeepLabCut and SLEAP exports, in [0, 1], from the heatmap's spread.
+
+    The raw ``confidence`` of the heatmaps table is the peak of the spatial softmax, which
+    shrinks with the heatmap's size (median 0.11 in the demo), so the ecosystem's thresholds
+    (movement's ``filter_by_confidence`` 0.6, DeepLabCut's ``pcutoff`` 0.6, keypoint-moseq's
+    ``conf_threshold`` 0.5) would drop nearly every point. The exported value is instead the
+    chance that the heatmap puts the point within ``r = tolerance * body_length`` pixels of the
+    reported keypoint (the PCK@0.1 radius of pose estimation, with the body length as the
+    scale), with the heatmap taken as the Gaussian of its covariance and widened to its widest
+    axis, so the value is a lower bound::
+
+        likelihood = 1 - exp(-r**2 / (2 * lambda_max))
+
+    where ``lambda_max`` is the larger eigenvalue of ``[[var_x, cov_xy], [cov_xy, var_y]]``.
+    A likelihood of 0.6 or more means ``sqrt(lambda_max) <= 0.739 r``: at least 60 % of the
+    heatmap's mass lies within a tenth of a body length of the point, which is what
+    bkind-multi calls a confident keypoint.
+
+    Parameters
+    ----------
+    var_x, var_y, cov_xy
+        The heatmap's covariance in frame pixels squared (heatmaps contract), any shape.
+    body_length
+        The animal's length in pixels (the export uses the median mask major axis of the video).
+    tolerance
+        ``r`` as a fraction of ``body_length``.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64 in [0, 1]; NaN where the covariance is NaN (an absent agent).
+    """
+    if not (np.isfinite(body_length) and body_length > 0):
+        raise ValueError(f"body length must be a positive number of pixels, got {body_length}")
+    vx, vy, c = (np.asarray(a, dtype=np.float64) for a in (var_x, var_y, cov_xy))
+    lam = (vx + vy) / 2 + np.sqrt(((vx - vy) / 2) ** 2 + c**2)
+    radius = tolerance * body_length
+    with np.errstate(divide="ignore"):
+        return 1.0 - np.exp(-(radius**2) / (2 * np.maximum(lam, 0.0)))
+
+
+def pose_from_table(table: Any, video_id: str | None = None, score: str = "confidence") -> Pose:
     """Build a :class:`Pose` from a long keypoints table (keypoints_gt or heatmaps contract).
 
     Parameters
     ----------
     table
         pandas DataFrame or Arrow table with ``frame``, ``agent``, ``keypoint``, ``x``, ``y``
-        and optionally ``confidence`` (used as the per-point score).
+        and optionally a score column.
     video_id
         Keep only rows of this video (when the table has a ``video_id`` column).
+    score
+        The column used as the per-point score, when the table has it.
 
     Returns
     -------
@@ -230,9 +284,9 @@ def pose_from_table(table: Any, video_id: str | None = None) -> Pose:
     xy[f_idx, a_idx, k_idx, 0] = df["x"].to_numpy()
     xy[f_idx, a_idx, k_idx, 1] = df["y"].to_numpy()
     scores = None
-    if "confidence" in df.columns:
+    if score in df.columns:
         scores = np.full((n_frames, len(agents), len(keypoints)), np.nan)
-        scores[f_idx, a_idx, k_idx] = df["confidence"].to_numpy()
+        scores[f_idx, a_idx, k_idx] = df[score].to_numpy()
     kp_names = [f"kp{int(k)}" if np.issubdtype(type(k), np.integer) else str(k) for k in keypoints]
     agent_names = [
         f"agent{int(a)}" if np.issubdtype(type(a), np.integer) else str(a) for a in agents

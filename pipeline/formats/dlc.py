@@ -175,7 +175,9 @@ def write_dlc(path: str | Path, pose: Pose, scorer: str = SCORER) -> Path:
     suffix = path.suffix.lower()
     if suffix == ".csv":
         with atomic_path(path) as tmp:
-            df.to_csv(tmp)
+            # NaN, not an empty cell: pandas reads a first data row with only its index filled
+            # in (a frame without points, e.g. before a frame range) as the index's name row.
+            df.to_csv(tmp, na_rep="NaN")
     elif suffix in (".h5", ".hdf5"):
         try:
             import tables  # noqa: F401
