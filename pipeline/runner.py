@@ -4,6 +4,12 @@ The unit of work is a stage for one video (per-video stages) or a stage for the 
 (global stages). A unit is *fresh* when its manifest exists and records the same schema
 version, parameter hash, code version and upstream/input hashes as now, and its outputs are
 unchanged on disk; otherwise it is *stale* (with the reasons) or *missing*.
+
+Freshness follows contents, not places: inputs are keyed by their path relative to the project
+file's folder (:meth:`Runner.input_key`) and outputs by their path in the work directory, each
+with a content hash, so a project folder copied or moved elsewhere (a scratch disk, another
+machine) stays fresh. A file whose size and mtime are unchanged is trusted without reading it;
+``verify`` (``bkind status --verify``, ``bkind run --verify``) reads every file again.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from pipeline.store import (
     atomic_write_json,
     canonical_json,
     current_hash,
+    file_stat,
     hash_file,
     hash_text,
     output_record,
@@ -116,7 +123,11 @@ def schema_hash(stage: Stage) -> str:
 class Runner:
     """Staleness checks and execution for one project and one list of stages."""
 
-    def __init__(self, project: Project, stages: Sequence[Stage] | None = None):
+    def __init__(
+        self, project: Project, stages: Sequence[Stage] | None = None, verify: bool = False
+    ):
+        """``verify``: read every input and output again to check its contents, instead of
+        trusting an unchanged size and modification time (see :class:`HashCache`)."""
         if stages is None:
             from stages import STAGES
 
@@ -129,7 +140,10 @@ class Runner:
                 if u not in self.stages or self.order.index(u) >= self.order.index(s.name):
                     raise RunError(f"stage {s.name!r}: upstream {u!r} must be declared before it")
         project.workdir.mkdir(parents=True, exist_ok=True)
-        self.hashes = HashCache(project.workdir / ".input-hashes.json")
+        self.verify = verify
+        self.hashes = HashCache(project.workdir / ".input-hashes.json", verify=verify)
+        self._base = project.path.parent.resolve()
+        self._output_hashes: dict[tuple[str, int, int], str | None] = {}
         self._status: dict[tuple[str, str | None], UnitStatus] = {}
 
     # ------------------------------------------------------------ units and manifests
@@ -152,6 +166,29 @@ class Runner:
             return [self.project.video(video)]
         return list(stage.videos(self.project))
 
+    def input_key(self, path: Path) -> str:
+        """Manifest key of an input file: its path relative to the project file's folder.
+
+        A file outside that folder keeps its absolute path. Keys (and the content hashes they
+        map to) then stay the same when the project's folder is copied or moved.
+        """
+        path = Path(path).resolve()
+        try:
+            return f"input:{path.relative_to(self._base).as_posix()}"
+        except ValueError:
+            return f"input:{path}"
+
+    def output_hash(self, rec: dict[str, Any]) -> str | None:
+        """:func:`~pipeline.store.current_hash` of a manifest's output record; under
+        ``verify``, each file is read once per size and mtime."""
+        if not self.verify:
+            return current_hash(rec, self.project.workdir)
+        path = self.project.workdir / rec["path"]
+        key = (rec["path"], *file_stat(path)) if path.is_file() else (rec["path"], -1, -1)
+        if key not in self._output_hashes:
+            self._output_hashes[key] = current_hash(rec, self.project.workdir, verify=True)
+        return self._output_hashes[key]
+
     def _inputs(self, stage: Stage, video: str | None) -> tuple[dict[str, str], list[str]]:
         """Current hashes of everything the unit reads, and reasons it cannot be computed."""
         inputs: dict[str, str] = {}
@@ -168,7 +205,7 @@ class Runner:
                     continue
                 man = read_manifest(self.manifest_path(up, uv)) or {}
                 for rec in man.get("outputs", []):
-                    inputs[rec["path"]] = current_hash(rec, self.project.workdir) or "missing"
+                    inputs[rec["path"]] = self.output_hash(rec) or "missing"
         for v in covered:
             # How a video is read is an input too: a new frame range or frame rate is new data.
             if v.frames is not None:
@@ -182,7 +219,7 @@ class Runner:
                 if not p.exists():
                     problems.append(f"input {p} does not exist")
                     continue
-                inputs[f"input:{p}"] = self.hashes.hash(p)
+                inputs[self.input_key(p)] = self.hashes.hash(p)
         return inputs, problems
 
     def expected(self, stage: Stage, video: str | None) -> dict[str, Any]:
@@ -249,7 +286,7 @@ class Runner:
                 "upstream changed: " + ", ".join(changed[:3]) + ("..." if len(changed) > 3 else "")
             )
         for rec in man.get("outputs", []):
-            if current_hash(rec, self.project.workdir) != rec["hash"]:
+            if self.output_hash(rec) != rec["hash"]:
                 reasons.append(f"output {rec['path']} modified or missing")
                 break
         return UnitStatus(stage.name, video, "stale" if reasons else "fresh", reasons)

@@ -108,13 +108,17 @@ class HashCache:
 
     The cache lives in one JSON file in the work directory. A file whose size and
     modification time are unchanged is not read again; any change triggers a full content
-    hash. The cache is rewritten atomically, so concurrent runs may lose an entry (which only
-    costs a re-hash) but never corrupt it.
+    hash. With ``verify``, every file is read again once per process whatever its size and
+    mtime say (bytes changed in place with the mtime restored are found that way only). The
+    cache is rewritten atomically, so concurrent runs may lose an entry (which only costs a
+    re-hash) but never corrupt it.
     """
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, verify: bool = False):
         self.path = path
+        self.verify = verify
         self._entries: dict[str, list] = {}
+        self._hashed: set[str] = set()  # read in this process: no need to verify again
         self._dirty = False
         if path.is_file():
             try:
@@ -135,10 +139,13 @@ class HashCache:
         key = str(path)
         entry = self._entries.get(key)
         if entry and entry[0] == size and entry[1] == mtime:
-            return entry[2]
+            if not self.verify or key in self._hashed:
+                return entry[2]
         digest = hash_file(path)
-        self._entries[key] = [size, mtime, digest]
-        self._dirty = True
+        self._hashed.add(key)
+        if entry != [size, mtime, digest]:
+            self._entries[key] = [size, mtime, digest]
+            self._dirty = True
         return digest
 
     def save(self) -> None:
@@ -297,16 +304,17 @@ def output_record(path: Path, base: Path) -> dict[str, Any]:
     return rec
 
 
-def current_hash(rec: dict[str, Any], base: Path) -> str | None:
+def current_hash(rec: dict[str, Any], base: Path, verify: bool = False) -> str | None:
     """Hash of a recorded output as it is on disk now (``None`` if the file is gone).
 
     Uses the recorded hash when size and mtime are unchanged (fast path) and re-hashes
-    the bytes otherwise.
+    the bytes otherwise, or always with ``verify``. A copied work directory (other mtimes,
+    same bytes) is re-hashed and found unchanged.
     """
     path = base / rec["path"]
     if not path.is_file():
         return None
     size, mtime = file_stat(path)
-    if size == rec.get("size") and mtime == rec.get("mtime_ns"):
+    if not verify and size == rec.get("size") and mtime == rec.get("mtime_ns"):
         return rec["hash"]
     return hash_file(path)

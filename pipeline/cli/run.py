@@ -19,6 +19,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--video", metavar="ID", help="only this video (per-video stages)")
     parser.add_argument("--shard", metavar="I/N", help="only shard I of N (0-based) of the videos")
     parser.add_argument("--dry-run", action="store_true", help="print what would run, and why")
+    parser.add_argument(
+        "--verify",
+        action="store_true",
+        help="check the contents of every input and output (slow), not only size and mtime",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -26,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.runner import Runner, parse_shard
 
     project = load_project(args.project)
-    runner = Runner(project)
+    runner = Runner(project, verify=args.verify)
     options = dict(
         from_=args.from_,
         until=args.until,

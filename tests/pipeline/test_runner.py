@@ -267,3 +267,70 @@ def test_stage_that_no_setting_needs_is_skipped(toy_project):
     set_stage(toy_project, "user", use_double=True)
     r = Runner(load_project(toy_project, stages=stages), stages=stages)
     assert [s.name for s, _, _ in r.plan()].count("double") == 3
+
+
+def _copy_without_times(src, dst):
+    """Copy a folder as scp or ``cp -r`` without ``-p`` does: same bytes, new mtimes."""
+    import shutil
+
+    shutil.copytree(src, dst, copy_function=shutil.copyfile)
+
+
+def test_a_copied_project_folder_stays_fresh(tmp_path):
+    src = write_project(tmp_path / "here")
+    runner(src).run()
+    time.sleep(0.01)  # the copies get other modification times
+    _copy_without_times(tmp_path / "here", tmp_path / "scratch" / "there")
+    copy = tmp_path / "scratch" / "there" / "project.yaml"
+    r = runner(copy)
+    assert set(states(r).values()) == {"fresh"}, [s.label for s in r.status_table()]
+    assert r.run() == []
+    moved = tmp_path / "moved"
+    (tmp_path / "here").rename(moved)
+    assert set(states(runner(moved / "project.yaml")).values()) == {"fresh"}
+
+
+def _rewrite_in_place(path, data: bytes):
+    """Change bytes without changing the size, then put the old mtime back."""
+    st = path.stat()
+    assert len(data) == st.st_size
+    path.write_bytes(data)
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+
+
+def test_verify_finds_bytes_changed_in_place_with_the_mtime_restored(toy_project):
+    runner(toy_project).run()
+    video = toy_project.parent / "videos" / "a.txt"
+    _rewrite_in_place(video, video.read_bytes().replace(b"1", b"7"))
+    out = toy_project.parent / "work" / "count" / "b.parquet"
+    # the file is the same size, so a flipped byte inside it is the in-place change to find
+    data = bytearray(out.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    _rewrite_in_place(out, bytes(data))
+
+    fast = states(runner(toy_project))
+    assert fast[("count", "a")] == fast[("count", "b")] == "fresh"  # size and mtime only
+    slow = Runner(load_project(toy_project, stages=TOY_STAGES), TOY_STAGES, verify=True)
+    labels = {(s.stage, s.video): s.label for s in slow.status_table()}
+    assert labels[("count", "a")].startswith("stale (upstream changed: input:videos/a.txt")
+    assert labels[("count", "b")] == "stale (output count/b.parquet modified or missing)"
+    assert labels[("count", "c")] == "fresh"
+    assert states(slow)[("total", None)] == "stale"
+    ran_now = ran(slow.run())
+    assert ("count", "a") in ran_now and ("count", "b") in ran_now
+    assert ("count", "c") not in ran_now
+    assert read_table(toy_project.parent / "work" / "count" / "a.parquet").column(
+        "value"
+    ).to_pylist() == [7.0, 2.0, 3.0]
+
+
+def test_status_and_run_pass_verify_to_the_runner(toy_project, monkeypatch):
+    from pipeline.cli import main
+
+    seen = []
+    monkeypatch.setattr(Runner, "status_table", lambda self: seen.append(self.verify) or [])
+    monkeypatch.setattr(Runner, "plan", lambda self, **kw: seen.append(self.verify) or [])
+    assert main(["status", str(toy_project), "--verify"]) == 0
+    assert main(["status", str(toy_project)]) == 0
+    assert main(["run", str(toy_project), "--dry-run", "--verify"]) == 0
+    assert seen == [True, False, True]
