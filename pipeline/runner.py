@@ -334,8 +334,12 @@ class Runner:
             finally:
                 fcntl.flock(fh, fcntl.LOCK_UN)
 
-    def run_unit(self, stage: Stage, video: str | None) -> dict[str, Any]:
-        """Run one unit now and write its manifest; returns the manifest."""
+    def run_unit(self, stage: Stage, video: str | None, forced: bool = False) -> dict[str, Any]:
+        """Run one unit now and write its manifest; returns the manifest.
+
+        ``forced`` (``--force``) tells the stage to start afresh: discovery then does not
+        resume from its checkpoint.
+        """
         exp = self.expected(stage, video)
         if exp["problems"]:
             raise RunError(
@@ -360,6 +364,7 @@ class Runner:
             self.stages,
             video=self.project.video(video) if video is not None else None,
             videos=covered,
+            forced=forced,
         )
         if not dist.is_main:
             # Ranks > 0 compute; rank 0 alone writes the marker, outputs and manifest.
@@ -495,7 +500,7 @@ class Runner:
             if reason.startswith("upstream") and current.state == "fresh":
                 continue  # the upstream re-run produced identical outputs
             log.info("%s%s: %s", st.name, f" [{vid}]" if vid else "", reason)
-            manifest = self.run_unit(st, vid)
+            manifest = self.run_unit(st, vid, forced=bool(kwargs.get("force")))
             if manifest:
                 manifests.append(manifest)
         if not planned:

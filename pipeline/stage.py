@@ -132,8 +132,11 @@ class StageContext:
         stages: dict[str, Stage],
         video: VideoSpec | None,
         videos: list[VideoSpec],
+        forced: bool = False,
     ):
         self.project = project
+        # ``bkind run --force``: start afresh (e.g. no resume from a training checkpoint).
+        self.forced = forced
         self.stage = stage
         self.config = config
         self.video = video

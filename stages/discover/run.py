@@ -71,7 +71,7 @@ def run(ctx: StageContext) -> None:
     try:
         data = build_training_data(sources, cfg, ctx.project.agents, cache_dir=cache_dir)
         data.fingerprint = data_fingerprint(sources, ctx.project.agents)
-        result = train(data, cfg, ctx.out_dir, ctx.device)
+        result = train(data, cfg, ctx.out_dir, ctx.device, resume=not ctx.forced)
     finally:
         shutil.rmtree(cache_dir, ignore_errors=True)
     if not ctx.is_main:

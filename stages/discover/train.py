@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import pickle
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -43,7 +44,7 @@ from torch import nn
 
 from pipeline.distributed import barrier, dist_info, init_process_group
 from pipeline.progress import progress
-from pipeline.store import atomic_path, canonical_json, hash_text
+from pipeline.store import ArtifactError, atomic_path, canonical_json, hash_text
 from stages.discover import NON_MATH_FIELDS, DiscoverConfig
 from stages.discover.data import (
     EpochSampler,
@@ -418,8 +419,21 @@ def save_checkpoint(path: Path, obj: dict[str, Any]) -> None:
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Load a checkpoint with ``weights_only=True`` (a checkpoint cannot run code)."""
-    return torch.load(path, map_location="cpu", weights_only=True)
+    """Load a checkpoint with ``weights_only=True`` (a checkpoint cannot run code).
+
+    Raises
+    ------
+    ArtifactError
+        Naming the file, when it is not a readable checkpoint (truncated, overwritten, or
+        holding objects that ``weights_only`` refuses).
+    """
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError) as exc:
+        first_line = (str(exc).splitlines() or [""])[0]
+        raise ArtifactError(
+            f"{path}: not a readable checkpoint ({type(exc).__name__}: {first_line})"
+        ) from exc
 
 
 def train(
@@ -429,6 +443,7 @@ def train(
     device: str = "cpu",
     on_step: Callable[[int, dict[str, float]], None] | None = None,
     plots: bool = True,
+    resume: bool = True,
 ) -> TrainResult:
     """Train (or resume training) a discovery model.
 
@@ -449,6 +464,9 @@ def train(
         every rank.
     plots
         Write ``loss.png`` and ``overlays/epoch_NNN.png`` after every epoch (rank 0 only).
+    resume
+        Resume from ``checkpoints/last.pt`` when it was written for the same settings and
+        data; ``False`` (``bkind run --force``) trains afresh and overwrites it, readable or not.
 
     Under torchrun (``WORLD_SIZE`` > 1) every rank calls this function; see the module
     docstring. Only rank 0 writes into ``out_dir``.
@@ -478,9 +496,14 @@ def train(
     vgg = VGGPerceptual(vgg_path).to(device) if vgg_path is not None else None
 
     step, elapsed, rows = 0, 0.0, []
-    if ckpt_path.is_file():
-        ck = load_checkpoint(ckpt_path)
-        if ck.get("format") == CHECKPOINT_FORMAT and ck.get("key") == key:
+    if not resume and ckpt_path.is_file():
+        log.info("training afresh (--force): not resuming from %s", ckpt_path)
+    elif ckpt_path.is_file():
+        try:
+            ck = load_checkpoint(ckpt_path)
+        except ArtifactError as exc:
+            raise ArtifactError(f"{exc}; `bkind run --force` trains afresh") from exc
+        if isinstance(ck, dict) and ck.get("format") == CHECKPOINT_FORMAT and ck.get("key") == key:
             net.load_state_dict(ck["model"])
             opt.load_state_dict(ck["optimizer"])
             if ck.get("scaler"):

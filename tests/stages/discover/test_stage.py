@@ -129,3 +129,50 @@ def test_interrupted_stage_resumes_and_ends_like_an_uninterrupted_run(
     resumed = torch.load(out / "model.pt", weights_only=True)["model"]
     assert all(torch.equal(reference[k], resumed[k]) for k in reference)
     assert Runner(project, STAGES).status(DISCOVER, None).state == "fresh"
+
+
+def test_force_trains_afresh_and_a_corrupt_checkpoint_is_a_one_line_error(
+    synth_project, monkeypatch, caplog
+):
+    import stages.discover.run as run_module
+    from pipeline.store import ArtifactError
+    from stages.discover.train import train
+
+    project = load_project(synth_project, stages=STAGES)
+    Runner(project, STAGES).run()
+    out = project.workdir / "discover"
+    reference = torch.load(out / "model.pt", weights_only=True)["model"]
+
+    class Killed(Exception):
+        pass
+
+    def stop_at_4(step, _):
+        if step == 4:
+            raise Killed
+
+    monkeypatch.setattr(run_module, "train", lambda *a, **k: train(*a, **k, on_step=stop_at_4))
+    with pytest.raises(Killed):
+        Runner(project, STAGES).run(stage="discover")
+    monkeypatch.setattr(run_module, "train", train)
+    ckpt = out / "checkpoints" / "last.pt"
+    caplog.set_level("INFO", logger="stages.discover.train")
+    Runner(project, STAGES).run(stage="discover", force=True)
+    assert "training afresh (--force)" in caplog.text and "at step" not in caplog.text
+    hist = pq.read_table(out / "history.parquet").to_pandas()
+    assert list(hist["step"]) == [1, 2, 3, 4, 5, 6]
+    trained = torch.load(out / "model.pt", weights_only=True)["model"]
+    assert all(torch.equal(reference[k], trained[k]) for k in reference)
+
+    # a checkpoint left by a crash half-way through writing it (not atomic on every disk)
+    monkeypatch.setattr(run_module, "train", lambda *a, **k: train(*a, **k, on_step=stop_at_4))
+    with pytest.raises(Killed):
+        Runner(project, STAGES).run(stage="discover")
+    monkeypatch.setattr(run_module, "train", train)
+    ckpt.write_bytes(ckpt.read_bytes()[:100])
+    with pytest.raises(ArtifactError) as err:
+        Runner(project, STAGES).run()
+    message = str(err.value)
+    assert message.startswith(f"{ckpt}: not a readable checkpoint") and "--force" in message
+    assert "\n" not in message
+    Runner(project, STAGES).run(force=True)
+    assert Runner(project, STAGES).status(DISCOVER, None).state == "fresh"
