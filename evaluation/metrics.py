@@ -27,6 +27,8 @@ import numpy as np
 import pandas as pd
 from sklearn.metrics import average_precision_score, confusion_matrix, precision_recall_curve
 
+from pipeline.errors import BkindError
+
 logger = logging.getLogger(__name__)
 
 OTHER = "other"
@@ -95,10 +97,10 @@ def labels_to_targets(
     frames = np.asarray(frames)
     position = pd.Series(np.arange(len(frames)), index=frames)
     if position.index.has_duplicates:
-        raise ValueError(f"{source}: duplicate frame numbers in the frames to label")
+        raise BkindError(f"{source}: duplicate frame numbers in the frames to label")
     unknown = set(labels["behavior"].astype(str)) - set(index)
     if unknown:
-        raise ValueError(f"{source}: behaviours not in the vocabulary: {sorted(unknown)}")
+        raise BkindError(f"{source}: behaviours not in the vocabulary: {sorted(unknown)}")
     rows = labels[labels["frame"].isin(position.index)]
     pos = position.loc[rows["frame"].to_numpy()].to_numpy()
     cls = rows["behavior"].astype(str).map(index).to_numpy()
@@ -109,7 +111,7 @@ def labels_to_targets(
         return out
     dup = rows["frame"][rows["frame"].duplicated()]
     if len(dup):
-        raise ValueError(
+        raise BkindError(
             f"{source}: frame {int(dup.iloc[0])} has several behaviour rows; "
             "use multilabel: true for overlapping behaviours"
         )

@@ -65,6 +65,8 @@ import numpy as np
 import pandas as pd
 from sklearn.linear_model import LinearRegression
 
+from pipeline.errors import BkindError
+
 logger = logging.getLogger(__name__)
 
 
@@ -115,7 +117,7 @@ def keypoint_matrix(
     """
     missing = {"frame", "agent", "keypoint", "x", "y"} - set(points.columns)
     if missing:
-        raise ValueError(f"{source}: missing columns {sorted(missing)}")
+        raise BkindError(f"{source}: missing columns {sorted(missing)}")
     width, height = _size_array(size, 1, source)[0]
     df = points[["frame", "agent", "keypoint", "x", "y"]].copy()
     df["x"] = df["x"].astype(np.float64) / width
@@ -128,7 +130,7 @@ def keypoint_matrix(
     df.loc[either, ["x", "y"]] = np.nan
     if df.duplicated(["frame", "agent", "keypoint"]).any():
         row = df[df.duplicated(["frame", "agent", "keypoint"])].iloc[0]
-        raise ValueError(
+        raise BkindError(
             f"{source}: several rows for frame {int(row.frame)}, agent {row.agent}, "
             f"keypoint {row.keypoint}"
         )

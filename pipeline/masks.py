@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from pipeline.errors import BkindError
+
 MASKS_SCHEMA = pa.schema(
     [
         ("video_id", pa.string()),
@@ -187,7 +189,7 @@ def read_masks(source: str | Path | pa.Table) -> tuple[np.ndarray, np.ndarray]:
     frames, maps = [], []
     for f, m in iter_masks(source):
         if maps and m.shape != maps[0].shape:
-            raise ValueError(
+            raise BkindError(
                 f"{source if not isinstance(source, pa.Table) else 'masks table'}: frame {f} "
                 f"label map is {m.shape[1]}x{m.shape[0]}, frame {frames[0]} is "
                 f"{maps[0].shape[1]}x{maps[0].shape[0]}"

@@ -30,6 +30,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.config import Project, VideoSpec
+from pipeline.errors import BkindError
 from pipeline.stage import Artifact, Stage
 
 logger = logging.getLogger(__name__)
@@ -123,19 +124,19 @@ def read_labels(video: VideoSpec):
     df = read_table(video.labels).to_pandas()
     missing = {"frame", "behavior"} - set(df.columns)
     if missing:
-        raise ValueError(f"{video.labels}: labels lack column(s) {sorted(missing)}")
+        raise BkindError(f"{video.labels}: labels lack column(s) {sorted(missing)}")
     if "video_id" in df.columns:
         ids = set(df["video_id"].astype(str))
         df = df[df["video_id"].astype(str) == video.id]
         if df.empty and ids:
-            raise ValueError(
+            raise BkindError(
                 f"{video.labels}: no rows for video {video.id!r} (file has {sorted(ids)[:5]})"
             )
     if df["frame"].isna().any() or df["behavior"].isna().any():
-        raise ValueError(f"{video.labels}: labels have empty frame or behavior values")
+        raise BkindError(f"{video.labels}: labels have empty frame or behavior values")
     frames = df["frame"].to_numpy()
     if not np.all(np.mod(frames, 1) == 0) or (frames < 0).any():
-        raise ValueError(f"{video.labels}: frame numbers must be non-negative integers")
+        raise BkindError(f"{video.labels}: frame numbers must be non-negative integers")
     return df.assign(frame=frames.astype(np.int64), behavior=df["behavior"].astype(str))[
         ["frame", "behavior"]
     ]
@@ -147,9 +148,9 @@ def feature_columns(columns: list[str], selection: str | tuple[str, ...], source
     if selection != "all":
         cols = [c for c in cols if c.startswith(tuple(selection))]
         if not cols:
-            raise ValueError(f"{source}: no feature column starts with any of {list(selection)}")
+            raise BkindError(f"{source}: no feature column starts with any of {list(selection)}")
     if not cols:
-        raise ValueError(f"{source}: features table has no feature column")
+        raise BkindError(f"{source}: features table has no feature column")
     return cols
 
 
@@ -159,9 +160,9 @@ def _contiguous(frames: np.ndarray, values: np.ndarray, source: str):
     Windows are taken in row space, so a gap in the frame numbers would silently shift time.
     """
     if len(frames) == 0:
-        raise ValueError(f"{source}: features table has no rows")
+        raise BkindError(f"{source}: features table has no rows")
     if np.any(np.diff(frames) <= 0):
-        raise ValueError(f"{source}: duplicate frame numbers in the features table")
+        raise BkindError(f"{source}: duplicate frame numbers in the features table")
     full = np.arange(frames[0], frames[-1] + 1)
     if len(full) == len(frames):
         return full, values, np.arange(len(frames))
@@ -196,7 +197,7 @@ def run(ctx) -> None:
         multilabel=cfg.multilabel,
     )
     if not cfg.seeds:
-        raise ValueError(f"{ctx.project.path}: stages.classify.seeds: give at least one seed")
+        raise BkindError(f"{ctx.project.path}: stages.classify.seeds: give at least one seed")
 
     videos, columns = [], None
     for v in ctx.videos:
@@ -207,7 +208,7 @@ def run(ctx) -> None:
             columns = cols
         elif cols != columns:
             diff = sorted(set(cols) ^ set(columns))
-            raise ValueError(f"{source}: feature columns differ from the other videos': {diff[:5]}")
+            raise BkindError(f"{source}: feature columns differ from the other videos': {diff[:5]}")
         frames = df["frame"].to_numpy(np.int64)
         full, values, rows = _contiguous(frames, df[columns].to_numpy(np.float32), source)
         videos.append((v, full, values, rows, frames, read_labels(v)))
@@ -216,7 +217,7 @@ def run(ctx) -> None:
     behaviours = behaviour_vocabulary(names)
     clash = sorted(set(behaviours) & set(RESERVED))
     if clash:
-        raise ValueError(f"behaviour names {clash} are reserved column names of the classify table")
+        raise BkindError(f"behaviour names {clash} are reserved column names of the classify table")
 
     train_x, train_y = [], []
     for v, full, values, rows, _, labels in videos:
@@ -235,7 +236,7 @@ def run(ctx) -> None:
         train_x.append(values)
         train_y.append(y)
     if not train_x:
-        raise ValueError(
+        raise BkindError(
             f"{ctx.project.path}: classify needs labels for at least one train video "
             "(videos[].labels)"
         )

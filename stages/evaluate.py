@@ -30,6 +30,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from pipeline.config import Project, VideoSpec
+from pipeline.errors import BkindError
 from pipeline.stage import Artifact, Stage
 
 logger = logging.getLogger(__name__)
@@ -143,7 +144,7 @@ def _classification(ctx, notes: list[str]):
         if behaviours is None:
             behaviours, seeds = beh, s
         elif beh != behaviours or s != seeds:
-            raise ValueError(
+            raise BkindError(
                 f"{ctx.upstream_path('classify', '', v.id)}: behaviours or seeds differ from "
                 "the other videos' (re-run classify)"
             )
@@ -155,7 +156,7 @@ def _classification(ctx, notes: list[str]):
         truth.append(y)
         for k in seeds:
             if not np.array_equal(by_seed[k]["frame"].to_numpy(), frames):
-                raise ValueError(f"classify table of {v.id}: seeds cover different frames")
+                raise BkindError(f"classify table of {v.id}: seeds cover different frames")
             probs.setdefault(k, []).append(by_seed[k][behaviours].to_numpy(np.float64))
         pred = by_seed[seeds[0]][behaviours].to_numpy().argmax(axis=1)
         ethograms.append(Ethogram(v.id, frames, y.argmax(axis=1) if multilabel else y, pred))
@@ -193,7 +194,7 @@ def _read_gt(v: VideoSpec):
     if "video_id" in df.columns:
         df = df[df["video_id"].astype(str) == v.id]
     if df.empty:
-        raise ValueError(f"{v.keypoints_gt}: no ground-truth keypoints for video {v.id!r}")
+        raise BkindError(f"{v.keypoints_gt}: no ground-truth keypoints for video {v.id!r}")
     return df
 
 

@@ -186,7 +186,7 @@ def write_dlc(path: str | Path, pose: Pose, scorer: str = SCORER) -> Path:
         with atomic_path(path) as tmp:
             df.to_hdf(tmp, key=H5_KEY, format="table", mode="w")
     else:
-        raise ValueError(f"{path}: DeepLabCut files end in .h5 or .csv")
+        raise FormatError(f"{path}: DeepLabCut files end in .h5 or .csv")
     return path
 
 

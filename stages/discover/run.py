@@ -14,6 +14,7 @@ import shutil
 
 import torch
 
+from pipeline.errors import BkindError
 from pipeline.stage import StageContext
 from pipeline.store import (
     ArtifactError,
@@ -54,7 +55,7 @@ def run(ctx: StageContext) -> None:
         # Fail before the (slow) preprocessing when the global batch cannot be split.
         local_batch_size(cfg.batch_size, ctx.dist.world_size)
     if not ctx.videos:
-        raise ValueError(
+        raise BkindError(
             f"{ctx.project.path}: discover: the project has no videos with split: train"
         )
     sources = []

@@ -28,6 +28,7 @@ from typing import Any, TypeVar
 import numpy as np
 import pyarrow as pa
 
+from pipeline.errors import BkindError
 from pipeline.masks import iter_masks
 from pipeline.progress import progress
 from pipeline.stage import StageContext
@@ -157,7 +158,7 @@ def autocast_dtype(precision: str, device: str):
     if torch.cuda.is_bf16_supported():
         return torch.bfloat16
     if precision == "bf16":
-        raise ValueError(
+        raise BkindError(
             f"stages.heatmaps.precision: bf16, but {torch.cuda.get_device_name()} does not "
             "support bf16; use precision: fp32 (or auto)"
         )

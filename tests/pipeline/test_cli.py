@@ -84,3 +84,29 @@ def test_a_bug_shows_its_traceback_and_exit_code_70(toy_project, capsys, monkeyp
     monkeypatch.setattr(Runner, "status_table", user_error)
     assert main(["status", str(toy_project)]) == 1
     assert capsys.readouterr().err == f"bkind: error: {toy_project}: something the user can fix\n"
+
+
+def test_bad_labels_and_ground_truth_are_the_tools_own_errors(tmp_path, capsys):
+    """What a user can fix in an input file is a BkindError: one line on the command line."""
+    import numpy as np
+    import pandas as pd
+    import pytest
+
+    from evaluation.metrics import labels_to_targets
+    from evaluation.regression import keypoint_matrix
+    from pipeline.config import VideoSpec
+    from pipeline.errors import BkindError
+    from stages.classify import read_labels
+
+    labels = tmp_path / "labels.parquet"
+    pd.DataFrame({"video_id": ["a"], "frame": [0], "behaviour": ["walk"]}).to_parquet(labels)
+    with pytest.raises(
+        BkindError, match=r"labels\.parquet: labels lack column\(s\) \['behavior'\]"
+    ):
+        read_labels(VideoSpec("a", tmp_path, "train", labels=labels))
+    rows = pd.DataFrame({"frame": [0], "behavior": ["fly"]})
+    with pytest.raises(BkindError, match=r"lab: behaviours not in the vocabulary: \['fly'\]"):
+        labels_to_targets(rows, np.arange(2), ["walk", "other"], source="lab")
+    gt = pd.DataFrame({"frame": [0], "agent": [1], "keypoint": ["nose"], "x": [1.0]})
+    with pytest.raises(BkindError, match=r"gt\.parquet: missing columns \['y'\]"):
+        keypoint_matrix(gt, np.arange(1), (10, 10), source="gt.parquet")
