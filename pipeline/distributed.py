@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
+from pipeline.errors import BkindError
+
 
 @dataclass(frozen=True)
 class DistInfo:
@@ -38,7 +40,7 @@ def dist_info() -> DistInfo:
             world_size=int(os.environ.get("WORLD_SIZE", 1)),
         )
     except ValueError as exc:
-        raise RuntimeError(f"RANK/LOCAL_RANK/WORLD_SIZE are not integers: {exc}") from None
+        raise BkindError(f"RANK/LOCAL_RANK/WORLD_SIZE are not integers: {exc}") from None
 
 
 def init_process_group(device: str) -> DistInfo:

@@ -16,7 +16,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from pipeline.config import Project, VideoSpec
+from pipeline.config import Project, ProjectError, VideoSpec
 from pipeline.store import ArtifactError, TableSpec, TableWriter, read_table, write_table
 
 log = logging.getLogger(__name__)
@@ -162,7 +162,7 @@ class StageContext:
 
                 available = torch.cuda.is_available()
                 if self.project.device == "cuda" and not available:
-                    raise RuntimeError(f"{self.project.path}: device: cuda, but no GPU is visible")
+                    raise ProjectError(f"{self.project.path}: device: cuda, but no GPU is visible")
                 self._device = "cuda" if available else "cpu"
         return self._device
 

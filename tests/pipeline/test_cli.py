@@ -110,3 +110,24 @@ def test_bad_labels_and_ground_truth_are_the_tools_own_errors(tmp_path, capsys):
     gt = pd.DataFrame({"frame": [0], "agent": [1], "keypoint": ["nose"], "x": [1.0]})
     with pytest.raises(BkindError, match=r"gt\.parquet: missing columns \['y'\]"):
         keypoint_matrix(gt, np.arange(1), (10, 10), source="gt.parquet")
+
+
+def test_a_missing_gpu_and_bad_torchrun_variables_are_user_errors(toy_project, monkeypatch):
+    import pytest
+    import torch
+
+    from pipeline.config import load_project
+    from pipeline.distributed import dist_info
+    from pipeline.errors import BkindError
+    from pipeline.stage import StageContext
+    from tests.pipeline.toy_stages import COUNT
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    project = load_project(toy_project, stages=[COUNT])
+    project = type(project)(**{**project.__dict__, "device": "cuda"})
+    ctx = StageContext(project, COUNT, None, {"count": COUNT}, None, list(project.videos))
+    with pytest.raises(BkindError, match="device: cuda, but no GPU is visible"):
+        ctx.device  # noqa: B018
+    monkeypatch.setenv("WORLD_SIZE", "two")
+    with pytest.raises(BkindError, match="RANK/LOCAL_RANK/WORLD_SIZE are not integers"):
+        dist_info()
