@@ -87,7 +87,7 @@ def main() -> int:
                 (like_all >= args.threshold).mean(),
                 np.median(like_all),
                 conf_all.mean(),
-                sum(kept_conf) / max(int(conf_all.sum()), 1),
+                sum(kept_conf) / conf_all.sum() if conf_all.any() else np.nan,
                 np.median(jk) if jk.size else np.nan,
                 np.median(jd) if jd.size else np.nan,
             )
@@ -102,7 +102,7 @@ def main() -> int:
     for r in rows:
         print(
             f"| {r[0]} | {r[1]} | {r[2]:.1%} | {r[3]:.1%} | {r[4]:.3f} | {r[5]:.1%} | "
-            f"{r[6]:.1%} | {r[7]:.2f} | {r[8]:.2f} |"
+            f"{'-' if np.isnan(r[6]) else f'{r[6]:.1%}'} | {r[7]:.2f} | {r[8]:.2f} |"
         )
     return 0
 
