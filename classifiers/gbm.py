@@ -33,6 +33,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from pipeline.errors import BkindError
+
 logger = logging.getLogger(__name__)
 
 #: Fields of a tree node that prediction needs (from scikit-learn's predictor records).
@@ -328,7 +330,7 @@ def train_gbm(
     edges = fit_edges(x)
     x = quantise(x, edges)
     if len(np.unique(y)) < 2:
-        raise ValueError(
+        raise BkindError(
             f"gbm needs at least two behaviours among the train frames, got {np.unique(y).tolist()}"
         )
     balanced = params.class_weight == "balanced"
@@ -340,7 +342,7 @@ def train_gbm(
         keep_val = ~np.isin(y_val, unseen)  # the trees cannot score a class they never saw
         x_val, y_val = x_val[keep_val], y_val[keep_val]
         if len(y_val) == 0:
-            raise ValueError("the validation share holds no frame of a trained behaviour")
+            raise BkindError("the validation share holds no frame of a trained behaviour")
         val = {"X_val": x_val, "y_val": y_val}
         if balanced:
             val["sample_weight_val"] = class_weights(y, n_classes)[y_val]

@@ -16,6 +16,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from pipeline.errors import BkindError
+
 UNUSED = -1  # target of a frame that is not trained on (or not validated on)
 
 
@@ -67,7 +69,7 @@ def split_validation(
     total = sum(n for *_, n in blocks)
     labelled = [b for b in blocks if b[3] > 0]
     if len(labelled) < 2:
-        raise ValueError(
+        raise BkindError(
             f"the train videos have {len(labelled)} labelled block(s): too few to hold out "
             "a validation share (use longer videos or validation: 0)"
         )
@@ -84,7 +86,7 @@ def split_validation(
         val[i][a:b] = targets[i][a:b]
         train[i][max(0, a - guard) : min(len(train[i]), b + guard)] = UNUSED
     if not any((t >= 0).any() for t in train):
-        raise ValueError(
+        raise BkindError(
             f"no train frame is left outside the validation blocks and their {guard}-frame "
             "guards (use longer videos, a smaller window or validation: 0)"
         )

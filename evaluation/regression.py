@@ -65,6 +65,8 @@ import numpy as np
 import pandas as pd
 from sklearn.linear_model import LinearRegression
 
+from pipeline.errors import BkindError
+
 logger = logging.getLogger(__name__)
 
 
@@ -115,7 +117,7 @@ def keypoint_matrix(
     """
     missing = {"frame", "agent", "keypoint", "x", "y"} - set(points.columns)
     if missing:
-        raise ValueError(f"{source}: missing columns {sorted(missing)}")
+        raise BkindError(f"{source}: missing columns {sorted(missing)}")
     width, height = _size_array(size, 1, source)[0]
     df = points[["frame", "agent", "keypoint", "x", "y"]].copy()
     df["x"] = df["x"].astype(np.float64) / width
@@ -128,7 +130,7 @@ def keypoint_matrix(
     df.loc[either, ["x", "y"]] = np.nan
     if df.duplicated(["frame", "agent", "keypoint"]).any():
         row = df[df.duplicated(["frame", "agent", "keypoint"])].iloc[0]
-        raise ValueError(
+        raise BkindError(
             f"{source}: several rows for frame {int(row.frame)}, agent {row.agent}, "
             f"keypoint {row.keypoint}"
         )
@@ -136,6 +138,15 @@ def keypoint_matrix(
     if columns is None:
         columns = sorted({(a, k) for _, a, k in wide.columns}, key=lambda c: (str(c[0]), str(c[1])))
     columns = [tuple(c) for c in columns]
+    # A repeated or agent-less column is a caller's bug (it once made the design matrix hold
+    # each keypoint once per frame): refuse it rather than fit on it.
+    seen: set[tuple] = set()
+    for c in columns:
+        if pd.isna(c[0]) or pd.isna(c[1]):
+            raise ValueError(f"{source}: input column {c} has no agent or keypoint (NaN)")
+        if c in seen:
+            raise ValueError(f"{source}: input column {c} appears twice")
+        seen.add(c)
     order = [(coord, a, k) for a, k in columns for coord in ("x", "y")]
     wide = wide.reindex(index=np.asarray(frames), columns=pd.MultiIndex.from_tuples(order))
     return wide.to_numpy(dtype=np.float64, copy=True), columns

@@ -35,6 +35,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from pipeline.config import Project, VideoSpec
+from pipeline.errors import BkindError
 from pipeline.stage import Artifact, Stage
 
 logger = logging.getLogger(__name__)
@@ -161,7 +162,7 @@ def _thresholds(ctx, behaviours: list[str]) -> dict[int, object]:
     for seed, g in df.groupby("seed"):
         by_name = dict(zip(g["behaviour"], g["threshold"], strict=True))
         if set(by_name) != set(behaviours):
-            raise ValueError(
+            raise BkindError(
                 f"{ctx.upstream_path('classify', 'thresholds')}: behaviours differ from the "
                 "classify tables' (re-run classify)"
             )
@@ -208,7 +209,7 @@ def _classification(ctx, notes: list[str]):
             other = behaviours.index(OTHER) if OTHER in behaviours else None
             thresholds = {} if multilabel else _thresholds(ctx, behaviours)
         elif beh != behaviours or s != seeds:
-            raise ValueError(
+            raise BkindError(
                 f"{ctx.upstream_path('classify', '', v.id)}: behaviours or seeds differ from "
                 "the other videos' (re-run classify)"
             )
@@ -217,7 +218,7 @@ def _classification(ctx, notes: list[str]):
         post, hard = {}, {}
         for k in seeds:
             if not np.array_equal(by_seed[k]["frame"].to_numpy(), frames):
-                raise ValueError(f"classify table of {v.id}: seeds cover different frames")
+                raise BkindError(f"classify table of {v.id}: seeds cover different frames")
             post[k] = smooth(by_seed[k][behaviours].to_numpy(np.float64), cfg.smooth)
             if not multilabel:
                 hard[k] = drop_short_bouts(decide(post[k], thresholds.get(k), other), cfg.min_bout)
@@ -321,7 +322,7 @@ def _read_gt(v: VideoSpec):
     if "video_id" in df.columns:
         df = df[df["video_id"].astype(str) == v.id]
     if df.empty:
-        raise ValueError(f"{v.keypoints_gt}: no ground-truth keypoints for video {v.id!r}")
+        raise BkindError(f"{v.keypoints_gt}: no ground-truth keypoints for video {v.id!r}")
     return df
 
 
@@ -383,6 +384,7 @@ def _gt_problem(gt_videos: list[VideoSpec], gts: dict, notes: list[str]) -> str 
 def _regression(ctx, notes: list[str]) -> list[tuple]:
     """Metric rows of the keypoint regression from each input set."""
     import numpy as np
+    import pandas as pd
 
     from evaluation.regression import (
         keypoint_matrix,
@@ -444,11 +446,19 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
     heat = {v.id: ctx.read_frame("heatmaps", "", v.id) for v in gt_videos} if use_kp else {}
     for vid, table in heat.items():
         if vid in renumber:
-            heat[vid] = table.assign(agent=table["agent"].map(renumber[vid]))
+            # Only mask slots are renumbered: agent 0 (the whole frame, ``masking: none``) is no
+            # slot and stays agent 0.
+            slots = table["agent"].map(renumber[vid])
+            heat[vid] = table.assign(
+                agent=slots.fillna(table["agent"]).astype(table["agent"].dtype)
+            )
 
     def pairs(tables):
-        found = {(a, k) for t in tables for a, k in zip(t["agent"], t["keypoint"], strict=True)}
-        return sorted(found, key=lambda c: (str(c[0]), str(c[1])))
+        # Distinct (agent, keypoint) pairs through pandas, so each is one input column.
+        found = pd.concat([t[["agent", "keypoint"]] for t in tables]).drop_duplicates()
+        return sorted(
+            map(tuple, found.itertuples(index=False)), key=lambda c: (str(c[0]), str(c[1]))
+        )
 
     gt_cols = pairs(gts.values())
     kp_cols = pairs(heat.values()) if use_kp else []

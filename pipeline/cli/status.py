@@ -16,6 +16,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="exit 1 when a unit that a run would produce is not fresh (for scripts)",
     )
+    parser.add_argument(
+        "--verify",
+        action="store_true",
+        help="read every input and output to check its contents (slow), instead of trusting "
+        "an unchanged size and modification time",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -23,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.runner import Runner
 
     project = load_project(args.project)
-    runner = Runner(project)
+    runner = Runner(project, verify=args.verify)
     rows = runner.status_table()
     width = max([len(r.video or "(project)") for r in rows] + [5])
     print(f"{'stage':<10} {'video':<{width}} status")

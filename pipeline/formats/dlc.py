@@ -12,10 +12,12 @@ as header rows, each starting with its level name::
     coords,x,y,likelihood,...
     0,412.3,220.1,0.98,...
 
-Reading ``.h5`` needs PyTables (``pip install tables``, the ``dlc`` extra); the ``.csv`` needs
-nothing more than pandas. The row index is the frame number for analysis outputs; for labelled
-data (``CollectedData_*``) it is the image path (or a MultiIndex of its parts), and the frame is
-the last run of digits of the file name (``img0042.png`` -> 42).
+The ``.h5`` files are read and written with PyTables (``tables``, a dependency of bkind-multi);
+the ``.csv`` needs nothing more than pandas. The row index is the frame number for analysis outputs; for labelled
+data (``CollectedData_*``) it is the image path, or (DeepLabCut >= 2.2, in both the ``.h5`` and
+the ``.csv``, where the header cells above them are empty) three index columns
+``labeled-data, <video>, <image name>``; the frame is the last run of digits of the image name
+(``img0042.png`` -> 42).
 
 Individuals are agents 1..N in column order. The ``single`` individual of multi-animal
 projects (body parts that exist once per video, not per animal) is not an animal and is left
@@ -31,14 +33,16 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.errors import MissingDependencyError
 from pipeline.formats import FormatError, Pose, import_pose, require_file, unique_names
 from pipeline.store import atomic_path
 
 log = logging.getLogger(__name__)
 
 TABLES_MISSING = (
-    "reading or writing DeepLabCut .h5 files needs PyTables: pip install 'bkind-multi[dlc]' "
-    "(or pip install tables); DeepLabCut's .csv output can be used instead"
+    "reading or writing DeepLabCut .h5 files needs PyTables, a dependency of bkind-multi that "
+    "this environment lacks: pip install tables (or reinstall: pip install -e .); "
+    "or use the .csv format (dlc-csv) instead"
 )
 LEVELS = ("scorer", "individuals", "bodyparts", "coords")
 SCORER = "bkind-multi"
@@ -53,7 +57,7 @@ def _read_frame(path: Path):
         try:
             import tables  # noqa: F401
         except ImportError as exc:
-            raise ImportError(TABLES_MISSING) from exc
+            raise MissingDependencyError(TABLES_MISSING) from exc
         try:
             return pd.read_hdf(path)
         except (ValueError, KeyError, OSError, TypeError) as exc:
@@ -61,7 +65,13 @@ def _read_frame(path: Path):
     if path.suffix.lower() == ".csv":
         with open(path, newline="") as fh:
             reader = csv.reader(fh)
-            first = [(next(reader, None) or [""])[0].strip().lower() for _ in range(4)]
+            rows = [next(reader, None) or [""] for _ in range(4)]
+        first = [r[0].strip().lower() for r in rows]
+        # DeepLabCut >= 2.2 labelled data has three index columns (labeled-data, video, image
+        # name): their header cells are empty after the level name.
+        n_index = 1
+        while n_index < len(rows[0]) and not rows[0][n_index].strip():
+            n_index += 1
         n_header = 0
         while n_header < len(first) and first[n_header] in LEVELS:
             n_header += 1
@@ -71,7 +81,7 @@ def _read_frame(path: Path):
                 f"found first cells {first}"
             )
         try:
-            return pd.read_csv(path, header=list(range(n_header)), index_col=0)
+            return pd.read_csv(path, header=list(range(n_header)), index_col=list(range(n_index)))
         except (ValueError, pd.errors.ParserError) as exc:
             raise FormatError(f"{path}: unreadable DeepLabCut csv ({exc})") from exc
     raise FormatError(f"{path}: expected a DeepLabCut .h5 or .csv file")
@@ -169,16 +179,18 @@ def write_dlc(path: str | Path, pose: Pose, scorer: str = SCORER) -> Path:
     suffix = path.suffix.lower()
     if suffix == ".csv":
         with atomic_path(path) as tmp:
-            df.to_csv(tmp)
+            # NaN, not an empty cell: pandas reads a first data row with only its index filled
+            # in (a frame without points, e.g. before a frame range) as the index's name row.
+            df.to_csv(tmp, na_rep="NaN")
     elif suffix in (".h5", ".hdf5"):
         try:
             import tables  # noqa: F401
         except ImportError as exc:
-            raise ImportError(TABLES_MISSING) from exc
+            raise MissingDependencyError(TABLES_MISSING) from exc
         with atomic_path(path) as tmp:
             df.to_hdf(tmp, key=H5_KEY, format="table", mode="w")
     else:
-        raise ValueError(f"{path}: DeepLabCut files end in .h5 or .csv")
+        raise FormatError(f"{path}: DeepLabCut files end in .h5 or .csv")
     return path
 
 

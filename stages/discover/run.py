@@ -14,6 +14,7 @@ import shutil
 
 import torch
 
+from pipeline.errors import BkindError
 from pipeline.stage import StageContext
 from pipeline.store import (
     ArtifactError,
@@ -54,7 +55,7 @@ def run(ctx: StageContext) -> None:
         # Fail before the (slow) preprocessing when the global batch cannot be split.
         local_batch_size(cfg.batch_size, ctx.dist.world_size)
     if not ctx.videos:
-        raise ValueError(
+        raise BkindError(
             f"{ctx.project.path}: discover: the project has no videos with split: train"
         )
     sources = []
@@ -71,7 +72,7 @@ def run(ctx: StageContext) -> None:
     try:
         data = build_training_data(sources, cfg, ctx.project.agents, cache_dir=cache_dir)
         data.fingerprint = data_fingerprint(sources, ctx.project.agents)
-        result = train(data, cfg, ctx.out_dir, ctx.device)
+        result = train(data, cfg, ctx.out_dir, ctx.device, resume=not ctx.forced)
     finally:
         shutil.rmtree(cache_dir, ignore_errors=True)
     if not ctx.is_main:
