@@ -93,7 +93,11 @@ def test_an_animal_resting_in_the_background_is_warned_about(tmp_path, caplog):
         "background"
     )
     logged = [r.getMessage() for r in caplog.records if r.name == "stages.segment.run"]
-    assert logged == [warning]
+    # The agent-count check says it too, in its own words: one blob where two are expected.
+    assert logged[-1] == warning and len(logged) == 2
+    assert (
+        "at most 1 foreground blob(s) in 95% of frames, but the project has agents: 2" in logged[0]
+    )
     status = [u for u in Runner(load_project(project)).status_table() if u.stage == "segment"]
     assert status[0].state == "fresh"
     assert status[0].label == f"fresh WARNING: {warning}"
