@@ -206,6 +206,11 @@ class SegmentConfig:
     frame_count_check
         ``error``: a video that decodes fewer frames than its container reports is an error;
         ``warn``: log it and use the frames that decode.
+    tracking
+        ``method: background`` only. ``false``: segment every frame on its own and number
+        the agents of each frame by position, with no tracker, relinker or heading vote (the
+        paper's per-frame segmentation row; identities swap, and ``heading`` has no head/tail
+        sign; see :mod:`stages.segment.framewise`).
     """
 
     method: Literal["background", "deva", "sam2", "coco-rle", "label-png"] = "background"
@@ -240,9 +245,12 @@ class SegmentConfig:
     relink_margin: float = 2.0
     heading_axis: Literal["core", "mask"] = "core"
     frame_count_check: Literal["error", "warn"] = "error"
+    tracking: bool = True
 
     def validate(self) -> None:
         """Check value ranges (called by :func:`pipeline.config.config_from_dict`)."""
+        if not self.tracking and self.method != "background":
+            raise ValueError("tracking: false is for method background (imports keep their ids)")
         if self.method == "background" and self.source is not None:
             raise ValueError("source: only for the importers (deva, sam2, coco-rle, label-png)")
         if self.source is not None and not self.source.strip():

@@ -43,7 +43,19 @@ def run(ctx: StageContext) -> None:
     """Write ``<video>.masks.parquet`` and ``<video>.tracks.parquet`` for ``ctx.video``."""
     config: SegmentConfig = ctx.config
     t0 = time.perf_counter()
-    if config.method == "background":
+    if config.method == "background" and not config.tracking:
+        from stages.segment.framewise import segment_video_framewise
+
+        info = segment_video_framewise(
+            ctx.video.source,
+            ctx.video.id,
+            ctx.project.agents,
+            config,
+            masks_writer=lambda: ctx.table_writer("masks"),
+            roi_mask=config.roi_mask_path(ctx.project),
+            fps=ctx.video.fps,
+        )
+    elif config.method == "background":
         info = segment_video(
             ctx.video.source,
             ctx.video.id,
