@@ -144,12 +144,20 @@ class DiscoverConfig:
 
     Target and losses
     -----------------
+    target
+        What the decoder reconstructs: ``structure`` (the default, B-KinD's structural
+        difference ``1 - cs(I_t, I_t+T)``, one channel); ``image``, frame t+T itself (its
+        three channels, after Jakab et al.; the paper's "Image Recon." row); ``image_bbox``,
+        frame t+T inside each agent's bounding box in that frame only (dilated by
+        ``region_dilate``; the paper's "Image Recon. bbox" row).
     target_scale
         Resolution of the reconstruction target relative to the input (1, 0.5 or 0.25).
     target_region
-        ``agents``: the target 1 - cs(I_t, I_t+T) is kept only inside the agents' masks (of both
-        frames, dilated by ``region_dilate`` input pixels), as in B-KinD-multi; ``frame``: the whole
-        frame; ``auto``: ``agents`` with per-agent masking or crops, else ``frame``.
+        ``agents``: the target is kept only inside the agents' masks (of both frames, dilated
+        by ``region_dilate`` input pixels), as in B-KinD-multi; ``frame``: the whole frame;
+        ``auto``: for ``target: structure``, ``agents`` with per-agent masking or crops, else
+        ``frame``; for ``target: image``, ``frame`` (the whole image is reconstructed);
+        ``target: image_bbox`` sets its own region and needs ``auto``.
     region_dilate
         See ``target_region``.
     recon_loss
@@ -235,6 +243,7 @@ class DiscoverConfig:
     frame_gap: int | tuple[int, ...] = 6
     frame_stride: int = 1
 
+    target: Literal["structure", "image", "image_bbox"] = "structure"
     target_scale: float = 0.5
     target_region: Literal["auto", "agents", "frame"] = "auto"
     region_dilate: int = 4
@@ -327,6 +336,11 @@ class DiscoverConfig:
             f"checkpoint_every: must be >= 0, got {self.checkpoint_every}",
         )
         need(self.cache_mb >= 0, f"cache_mb: must be >= 0, got {self.cache_mb}")
+        need(
+            self.target != "image_bbox" or self.target_region == "auto",
+            f"target_region: target image_bbox reconstructs inside the agents' boxes; "
+            f"leave target_region auto, got {self.target_region!r}",
+        )
         need(self.region_dilate >= 0, f"region_dilate: must be >= 0, got {self.region_dilate}")
         need(
             self.appearance_channels is None or self.appearance_channels >= 1,

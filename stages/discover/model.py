@@ -278,10 +278,19 @@ class UpBlock(nn.Module):
 
 
 class Decoder(nn.Module):
-    """Appearance features (stride 32) + keypoint Gaussians at every scale -> 1-channel target."""
+    """Appearance features (stride 32) + keypoint Gaussians at every scale -> the target.
+
+    ``out_channels``: 1 for the structural difference, 3 for an image target.
+    """
 
     def __init__(
-        self, c_app: int, n_gauss: int, n_up: int, dropout: float, app_channels: int | None
+        self,
+        c_app: int,
+        n_gauss: int,
+        n_up: int,
+        dropout: float,
+        app_channels: int | None,
+        out_channels: int = 1,
     ):
         super().__init__()
         self.project = nn.Conv2d(c_app, app_channels, 1) if app_channels else nn.Identity()
@@ -292,7 +301,7 @@ class Decoder(nn.Module):
             cout = max(8, base // 2 ** (level + 1))  # halving, as 2048 -> 1024 -> ... -> 64
             self.blocks.append(UpBlock(c, n_gauss, cout))
             c = cout
-        self.out = nn.Conv2d(c, 1, 1)
+        self.out = nn.Conv2d(c, out_channels, 1)
 
     def forward(self, appearance: torch.Tensor, gaussians: list[torch.Tensor]) -> torch.Tensor:
         x = self.dropout(self.project(appearance))
@@ -337,6 +346,8 @@ class BKinD(nn.Module):
             self.n_up,
             cfg["dropout"],
             cfg.get("appearance_channels"),
+            # models saved before image targets existed reconstruct the structural difference
+            1 if cfg.get("target", "structure") == "structure" else 3,
         )
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
@@ -384,7 +395,7 @@ class BKinD(nn.Module):
         masks_t: torch.Tensor | None = None,
         masks_u: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, Keypoints, Keypoints]:
-        """Reconstruction (B, 1, S', S') and the keypoints of both frames of each pair."""
+        """Reconstruction (B, 1 or 3, S', S') and the keypoints of both frames of each pair."""
         b = img_t.shape[0]
         masks = None if masks_t is None else torch.cat([masks_t, masks_u])
         feats, kp = self.keypoints(torch.cat([img_t, img_u]), masks)

@@ -272,6 +272,17 @@ class Batch:
     region: torch.Tensor | None
 
 
+def agent_boxes(masks: torch.Tensor) -> torch.Tensor:
+    """(B, N, S, S) bool masks -> the same shape, true inside each mask's bounding box."""
+    rows, cols = masks.any(-1), masks.any(-2)  # (B, N, S): rows / columns the mask reaches
+
+    def span(hit: torch.Tensor) -> torch.Tensor:
+        # from the first to the last hit: reached from the start and from the end
+        return (hit.cumsum(-1) > 0) & (hit.flip(-1).cumsum(-1).flip(-1) > 0)
+
+    return span(rows)[..., :, None] & span(cols)[..., None, :]
+
+
 def prepare_batch(
     raw: dict[str, torch.Tensor], cfg: DiscoverConfig, data: TrainingData, device: str
 ) -> Batch:
@@ -287,13 +298,21 @@ def prepare_batch(
     stride = int(round(1 / cfg.target_scale))
     small_t = F.avg_pool2d(img_t, stride) if stride > 1 else img_t
     small_u = F.avg_pool2d(img_u, stride) if stride > 1 else img_u
-    with torch.no_grad():
-        target = cs_target(small_t, small_u)
+    if cfg.target == "structure":
+        with torch.no_grad():
+            target = cs_target(small_t, small_u)
+    else:  # image and image_bbox: frame t+T itself
+        target = small_u
     use_region = cfg.target_region == "agents" or (
-        cfg.target_region == "auto" and (per_agent or data.mode == "crop")
+        cfg.target_region == "auto"
+        and cfg.target == "structure"
+        and (per_agent or data.mode == "crop")
     )
     region = None
-    if use_region:
+    if cfg.target == "image_bbox":
+        boxes = dilate(agent_boxes(all_u).any(1, keepdim=True).float(), cfg.region_dilate)
+        region = F.max_pool2d(boxes, stride) if stride > 1 else boxes
+    elif use_region:
         union = (all_t.any(1, keepdim=True) | all_u.any(1, keepdim=True)).float()
         union = dilate(union, cfg.region_dilate)
         region = F.max_pool2d(union, stride) if stride > 1 else union
