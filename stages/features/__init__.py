@@ -104,6 +104,13 @@ class FeaturesConfig:
     mask_features
         Include the mask features (area, centroid speed and distance, relative orientation)
         from the segment stage's tracks.
+    inputs
+        ``switches`` (the default): the switches above decide. The other values are the
+        paper's classifier inputs and replace the switches: ``pose``, the keypoint
+        coordinates only (``a1_kp03_x``, ``a1_kp03_y``); ``pose_conf``, those and each
+        keypoint's confidence; ``pose_conf_cov``, those and its covariance too. The per-agent
+        ``interp_flag`` / ``gap_flag`` columns, which say where coordinates were filled in or
+        are missing, come with every choice.
     """
 
     source: Literal["discovered", "gt"] = "discovered"
@@ -116,6 +123,23 @@ class FeaturesConfig:
     include_confidence: bool = False
     include_covariance: bool = False
     mask_features: bool = True
+    inputs: Literal["switches", "pose", "pose_conf", "pose_conf_cov"] = "switches"
+
+    def __post_init__(self) -> None:
+        # An input preset sets the switches once, so the parameter hash and every reader
+        # see the columns that are computed.
+        if self.inputs != "switches":
+            preset = {
+                "positions": True,
+                "speed": False,
+                "distances": False,
+                "angles": False,
+                "include_confidence": self.inputs in ("pose_conf", "pose_conf_cov"),
+                "include_covariance": self.inputs == "pose_conf_cov",
+                "mask_features": False,
+            }
+            for name, value in preset.items():
+                object.__setattr__(self, name, value)
 
     def validate(self) -> None:
         if self.smoothing < 0 or (self.smoothing > 1 and self.smoothing % 2 == 0):

@@ -421,3 +421,42 @@ def test_whole_frame_keypoints_of_the_single_agent_baseline(tmp_path):
     assert "a0_kp00_speed" in df.columns and "a0_gap_flag" in df.columns
     assert not any(c.startswith(("a1_", "a2_")) for c in df.columns)
     assert "mask_dist_a1_a2" in df.columns and len(df) == 20
+
+
+@pytest.mark.parametrize(
+    ("inputs", "extra"),
+    [
+        ("pose", []),
+        ("pose_conf", ["conf"]),
+        ("pose_conf_cov", ["conf", "var_x", "var_y", "cov_xy"]),
+    ],
+)
+def test_input_presets_select_the_papers_classifier_inputs(inputs, extra):
+    t_len, shape = 6, (6, 2, 2)
+    rng = np.random.default_rng(0)
+    values = {k: rng.random(shape) for k in ("confidence", "var_x", "var_y", "cov_xy")}
+    kp = series(rng.random(shape) * 50, rng.random(shape) * 50, **values)
+    tracks = TrackSeries(
+        cx=np.full((t_len, 2), 10.0),
+        cy=np.full((t_len, 2), 20.0),
+        area=np.full((t_len, 2), 100.0),
+        angle=np.zeros((t_len, 2)),
+        major=np.full((t_len, 2), 20.0),
+        minor=np.full((t_len, 2), 5.0),
+    )
+    # the preset replaces the switches, whatever they say
+    cfg = FeaturesConfig(inputs=inputs, speed=True, include_covariance=True)
+    f = compute_features(kp, FPS, cfg, tracks)
+    per_kp = [f"a{a}_kp{k:02d}" for a in (1, 2) for k in (0, 1)]
+    expected = [f"{p}_{c}" for c in ["x", "y", *extra] for p in per_kp]
+    expected += [f"a{a}_{flag}" for flag in ("interp_flag", "gap_flag") for a in (1, 2)]
+    assert sorted(f) == sorted(expected)
+    np.testing.assert_allclose(f["a2_kp01_x"], kp.x[:, 1, 1], rtol=1e-6)
+    if "conf" in extra:
+        np.testing.assert_allclose(f["a1_kp00_conf"], values["confidence"][:, 0, 0], rtol=1e-6)
+    if "cov_xy" in extra:
+        np.testing.assert_allclose(f["a2_kp00_cov_xy"], values["cov_xy"][:, 1, 0], rtol=1e-6)
+    # the default keeps the switches: speeds, distances, angles and mask features are there
+    default = compute_features(kp, FPS, FeaturesConfig(), tracks)
+    assert "a1_kp00_speed" in default and "mask_a1_area" in default
+    assert not any(c.endswith("_conf") for c in default)
