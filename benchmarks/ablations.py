@@ -1,0 +1,420 @@
+"""The B-KinD-multi paper's comparison tables on one project: one setting varied per row.
+
+    python benchmarks/ablations.py PROJECT.yaml [--table all|segmentation,target,...]
+                                   [--steps N] [--epochs E] [--seeds 42,43,...]
+                                   [--sizes 64,128] [--out DIR] [--dataset calms21|flyvsfly]
+                                   [--set STAGE.KEY=VALUE ...]
+
+Tables (:data:`TABLES`) and the setting each row changes against the project's own:
+
+``segmentation``
+    ``segment.tracking``: the tracked masks, or frame-by-frame masks with no temporal model
+    (the paper's SAM-Track row; :mod:`stages.segment.framewise`).
+``target``
+    ``discover.target``: the structural difference, frame t+T itself, or frame t+T inside
+    each agent's box (the paper's Image Recon. and Image Recon. bbox rows).
+``inputs``
+    ``features.inputs``: the classifier sees keypoint coordinates only, + confidence,
+    + covariance (needs behaviour labels on the test videos; skipped otherwise).
+``losses``
+    ``discover.separation_weight`` / ``equivariance_weight``: reconstruction only,
+    + separation (0.05, B-KinD's), + equivariance (1.0), both; the two extra losses switch on
+    at ``--curriculum-epoch`` (the paper's curriculum, scaled to the budget's epochs).
+``image_size``
+    ``discover.image_size``: one row per ``--sizes`` entry (the CPU-sized 64 px crops by
+    default; 128 / 256 px where the budget allows).
+
+Every row runs in its own work directory under ``--out`` (default ``runs/ablations`` beside
+the project file), named by a hash of its resolved stage settings, so rows whose settings
+agree (the project's own row appears in several tables) run once, and a re-run resumes
+where it stopped. The project's own settings run first (the *base* row); before a row runs,
+the upstream stage folders it shares with the base are copied into its work directory
+(segment for the discovery rows; segment, discover and heatmaps for the classifier-input
+rows), and the runner's freshness check then re-runs only what the row changed.
+
+``--steps`` is the discovery budget per row (``--epochs`` epochs of ``steps / epochs``
+steps; without it the project's own); ``--seeds`` the classifier seeds. Each row prints the
+keypoint-regression %-MSE on the test videos with the mask-centroid baseline beside it, the
+MAP (mean +- std over the classifier seeds) when the project has labels, the wall time of
+the stages the row ran itself, the budget, and the paper's figure where DESIGN.md has one
+for that row: the paper's headline numbers are of its full method (tracked masks,
+structural difference, both losses, 256 px), so only those rows get one, for scale; the
+paper's per-ablation figures are not in DESIGN.md and are not made up here. The rows are
+also written to ``ablations.json`` in ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from paper_protocol import PAPER, fmt, parse_sets  # noqa: E402
+
+log = logging.getLogger("ablations")
+
+
+@dataclass(frozen=True)
+class Row:
+    """One row of a table: a label, the stage settings it changes, and the paper's figure key."""
+
+    label: str
+    changes: dict[str, dict[str, Any]]
+    paper: bool = False  # the paper's full method in this table's dimension
+
+
+@dataclass(frozen=True)
+class Table:
+    """A named table: its rows and the base stages each row may take from the base run."""
+
+    name: str
+    rows: tuple[Row, ...]
+    reuse: tuple[str, ...]
+    needs_labels: bool = False
+
+
+SEPARATION, EQUIVARIANCE = 0.05, 1.0  # B-KinD's weights
+
+
+def tables(sizes: list[int], curriculum_epoch: int) -> dict[str, Table]:
+    """The tables, with the image sizes and the losses' curriculum epoch of this run."""
+
+    def losses(sep: float, eq: float) -> dict[str, dict[str, Any]]:
+        d: dict[str, Any] = {"separation_weight": sep, "equivariance_weight": eq}
+        if sep or eq:  # the curriculum matters only to the extra losses
+            d["curriculum_epoch"] = curriculum_epoch
+        return {"discover": d}
+
+    return {
+        "segmentation": Table(
+            "segmentation",
+            (
+                Row("tracked", {"segment": {"tracking": True}}, paper=True),
+                Row("frame-by-frame", {"segment": {"tracking": False}}),
+            ),
+            reuse=(),
+        ),
+        "target": Table(
+            "target",
+            (
+                Row("structural difference", {"discover": {"target": "structure"}}, paper=True),
+                Row("image", {"discover": {"target": "image"}}),
+                Row("image in bbox", {"discover": {"target": "image_bbox"}}),
+            ),
+            reuse=("segment",),
+        ),
+        "inputs": Table(
+            "inputs",
+            (
+                Row("pose", {"features": {"inputs": "pose"}}),
+                Row("+conf", {"features": {"inputs": "pose_conf"}}),
+                Row("+cov", {"features": {"inputs": "pose_conf_cov"}}),
+            ),
+            reuse=("segment", "discover", "heatmaps"),
+            needs_labels=True,
+        ),
+        "losses": Table(
+            "losses",
+            (
+                Row("reconstruction only", losses(0.0, 0.0)),
+                Row("+ separation", losses(SEPARATION, 0.0)),
+                Row("+ equivariance", losses(0.0, EQUIVARIANCE)),
+                Row("both", losses(SEPARATION, EQUIVARIANCE), paper=True),
+            ),
+            reuse=("segment",),
+        ),
+        "image_size": Table(
+            "image_size",
+            tuple(Row(f"{s} px", {"discover": {"image_size": s}}, paper=s == 256) for s in sizes),
+            reuse=("segment",),
+        ),
+    }
+
+
+@dataclass
+class Result:
+    """What one row measured."""
+
+    table: str
+    row: str
+    settings: str
+    workdir: str
+    steps: int | None
+    pct_mse: float | None = None
+    centroid: float | None = None
+    map_mean: float | None = None
+    map_std: float | None = None
+    seeds: int = 0
+    seconds: float = 0.0
+    ran: list[str] = field(default_factory=list)
+    paper_pct_mse: float | None = None
+    paper_map: float | None = None
+
+
+def merge(*parts: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Stage sections merged left to right (later settings win)."""
+    out: dict[str, dict[str, Any]] = {}
+    for part in parts:
+        for stage, values in part.items():
+            out.setdefault(stage, {}).update(values)
+    return out
+
+
+def budget(steps: int | None, epochs: int) -> dict[str, dict[str, Any]]:
+    """The discovery budget as stage settings (empty: the project's own)."""
+    if steps is None:
+        return {}
+    epochs = max(1, min(epochs, steps))
+    return {"discover": {"epochs": epochs, "steps_per_epoch": math.ceil(steps / epochs)}}
+
+
+def resolved(project) -> dict[str, dict[str, Any]]:
+    """Every stage's resolved settings (defaults filled in) as JSON values: what identifies a run."""
+    from pipeline.config import config_dict, stage_config
+    from stages import STAGES
+
+    settings = {s.name: config_dict(stage_config(project, s)) for s in STAGES}
+    return json.loads(json.dumps(settings, default=str))  # tuples as lists, as read back
+
+
+def row_key(settings: dict[str, dict[str, Any]]) -> str:
+    """A short stable name for a row's work directory."""
+    from pipeline.store import canonical_json, hash_text
+
+    return hash_text(canonical_json(settings))[:12]
+
+
+def copy_stage(src: Path, dst: Path) -> bool:
+    """Copy a stage folder of another work directory (modification times kept, so the
+    runner's size-and-mtime fast path recognises the files); ``False`` if there is none."""
+    if not (src / "manifest.json").is_file() and not any(src.glob("*.manifest.json")):
+        return False
+    shutil.copytree(src, dst, copy_function=shutil.copy2, dirs_exist_ok=False)
+    return True
+
+
+def run_row(
+    project,
+    changes: dict[str, dict[str, Any]],
+    out: Path,
+    base: Path | None,
+    reuse: tuple[str, ...],
+) -> tuple[Path, list[str], float, dict[str, dict]]:
+    """Run one row's project in its own work directory; returns (workdir, stages run, s, settings)."""
+    from pipeline.runner import Runner
+
+    stages = merge(project.stages, changes)
+    settings = resolved(dataclasses.replace(project, stages=stages))
+    workdir = out / row_key(settings)
+    row_project = dataclasses.replace(project, stages=stages, workdir=workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    (workdir / "row.json").write_text(json.dumps({"stages": stages}, indent=1, default=str))
+    if base is not None and base != workdir:
+        base_settings = json.loads((base / "settings.json").read_text())
+        for name in reuse:
+            # Only a stage whose settings, and whose upstream stages' settings, match the
+            # base's can be fresh there; the runner checks the rest.
+            if settings.get(name) == base_settings.get(name) and not (workdir / name).exists():
+                if copy_stage(base / name, workdir / name):
+                    log.info("%s: %s copied from the base run", workdir.name, name)
+    (workdir / "settings.json").write_text(json.dumps(settings, indent=1, default=str))
+    t0 = time.perf_counter()
+    manifests = Runner(row_project).run()
+    seconds = time.perf_counter() - t0
+    ran = sorted({m["stage"] for m in manifests if isinstance(m, dict) and "stage" in m})
+    return workdir, ran, seconds, settings
+
+
+def read_metrics(workdir: Path) -> dict[str, float]:
+    """Headline test metrics of a row (no behaviour, no seed): metric -> value."""
+    import pandas as pd
+
+    path = workdir / "evaluate" / "metrics.parquet"
+    if not path.is_file():
+        return {}
+    m = pd.read_parquet(path)
+    head = m[m["behaviour"].isna() & m["seed"].isna() & (m["split"] == "test")]
+    return dict(zip(head["metric"], head["value"], strict=True))
+
+
+def has_labels(project) -> bool:
+    """The project's test videos carry behaviour labels (so MAP can be measured)."""
+    return any(v.labels is not None for v in project.split("test"))
+
+
+def _number(x: Any) -> float | None:
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else float(x)
+
+
+def ablations(
+    project_path: Path,
+    names: list[str],
+    out: Path,
+    overrides: dict[str, dict],
+    steps: int | None = None,
+    epochs: int = 3,
+    seeds: list[int] | None = None,
+    sizes: list[int] | None = None,
+    curriculum_epoch: int = 1,
+    dataset: str | None = None,
+) -> list[Result]:
+    """Run the named tables (module docstring); returns one result per row."""
+    from pipeline.config import load_project
+
+    project = load_project(project_path)
+    common = merge(overrides, budget(steps, epochs))
+    if seeds:
+        common = merge(common, {"classify": {"seeds": list(seeds)}})
+    project = dataclasses.replace(project, stages=merge(project.stages, common))
+    all_tables = tables(sizes or [64, 128], curriculum_epoch)
+    labelled = has_labels(project)
+    paper = PAPER.get(dataset or "", {})
+    base, _, _, _ = run_row(project, {}, out, None, ())
+    log.info("base run: %s", base)
+    results = []
+    for name in names:
+        table = all_tables[name]
+        if table.needs_labels and not labelled:
+            log.warning("table %s: the test videos have no behaviour labels; skipped", name)
+            continue
+        for row in table.rows:
+            workdir, ran, seconds, settings = run_row(project, row.changes, out, base, table.reuse)
+            metrics = read_metrics(workdir)
+            d = settings["discover"]
+            total = None if d["steps_per_epoch"] is None else d["epochs"] * d["steps_per_epoch"]
+            results.append(
+                Result(
+                    table=name,
+                    row=row.label,
+                    settings=", ".join(
+                        f"{s}.{k}={v}" for s, kv in row.changes.items() for k, v in kv.items()
+                    ),
+                    workdir=str(workdir),
+                    steps=total,
+                    pct_mse=_number(metrics.get("pct_mse/keypoints")),
+                    centroid=_number(metrics.get("pct_mse/mask_centroid")),
+                    map_mean=_number(metrics.get("MAP_mean")),
+                    map_std=_number(metrics.get("MAP_std")),
+                    seeds=len(settings["classify"]["seeds"]) if labelled else 0,
+                    seconds=round(seconds, 1),
+                    ran=ran,
+                    paper_pct_mse=paper.get("pct_mse", {}).get("bkind-multi")
+                    if row.paper
+                    else None,
+                    paper_map=paper.get("MAP", {}).get("bkind-multi") if row.paper else None,
+                )
+            )
+            log.info("%s / %s: %s", name, row.label, results[-1])
+    from pipeline.store import atomic_path
+
+    with atomic_path(out / "ablations.json") as tmp:
+        tmp.write_text(json.dumps([dataclasses.asdict(r) for r in results], indent=1))
+    return results
+
+
+def print_tables(results: list[Result], out=None) -> None:
+    """One markdown table per ablation table (to ``out``, default stdout)."""
+    out = out if out is not None else sys.stdout
+    for name in dict.fromkeys(r.table for r in results):
+        rows = [r for r in results if r.table == name]
+        print(f"\n### {name}\n", file=out)
+        print(
+            "| row | %-MSE | mask-centroid %-MSE | MAP (mean +- std, seeds) | wall s "
+            "| stages run | budget (steps) | paper %-MSE / MAP |",
+            file=out,
+        )
+        print("|---|---|---|---|---|---|---|---|", file=out)
+        for r in rows:
+            cls = (
+                "-" if r.map_mean is None else f"{fmt(r.map_mean)} +- {fmt(r.map_std)} ({r.seeds})"
+            )
+            paper = (
+                "-"
+                if r.paper_pct_mse is None and r.paper_map is None
+                else f"{fmt(r.paper_pct_mse)} / {fmt(r.paper_map)}"
+            )
+            print(
+                f"| {r.row} | {fmt(r.pct_mse)} | {fmt(r.centroid)} | {cls} | {r.seconds:.0f} "
+                f"| {', '.join(r.ran) or 'none (reused)'} "
+                f"| {'project' if r.steps is None else r.steps} | {paper} |",
+                file=out,
+            )
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers, got {text!r}"
+        ) from exc
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("project", type=Path, help="a project.yaml (e.g. made by bkind import)")
+    parser.add_argument(
+        "--table",
+        default="all",
+        help=f"comma-separated tables, or all (default): {', '.join(tables([64], 1))}",
+    )
+    parser.add_argument(
+        "--steps", type=int, help="discovery steps per row (default: the project's)"
+    )
+    parser.add_argument("--epochs", type=int, default=3, help="epochs the steps are split into")
+    parser.add_argument("--seeds", type=_ints, help="classifier seeds, e.g. 42,43,44")
+    parser.add_argument("--sizes", type=_ints, default=[64, 128], help="image_size rows")
+    parser.add_argument(
+        "--curriculum-epoch",
+        type=int,
+        default=1,
+        help="epoch the losses table's extra losses start",
+    )
+    parser.add_argument(
+        "--out", type=Path, help="work directories (default runs/ablations beside the project)"
+    )
+    parser.add_argument("--dataset", choices=list(PAPER), help="whose paper numbers to print")
+    parser.add_argument("--set", action="append", default=[], metavar="STAGE.KEY=VALUE")
+    args = parser.parse_args(argv)
+    known = list(tables([64], 1))
+    names = known if args.table == "all" else [t for t in args.table.split(",") if t]
+    unknown = sorted(set(names) - set(known))
+    if unknown or not names:
+        parser.error(
+            f"--table {args.table!r}: unknown {unknown or 'none given'}; choose from {known}"
+        )
+    if args.steps is not None and args.steps < 1:
+        parser.error(f"--steps: must be >= 1, got {args.steps}")
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    project = args.project.resolve()
+    out = (args.out or project.parent / "runs" / "ablations").resolve()
+    results = ablations(
+        project,
+        names,
+        out,
+        parse_sets(args.set),
+        steps=args.steps,
+        epochs=args.epochs,
+        seeds=args.seeds,
+        sizes=args.sizes,
+        curriculum_epoch=args.curriculum_epoch,
+        dataset=args.dataset,
+    )
+    print_tables(results)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
