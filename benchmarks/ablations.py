@@ -199,8 +199,19 @@ def copy_stage(src: Path, dst: Path) -> bool:
     runner's size-and-mtime fast path recognises the files); ``False`` if there is none."""
     if not (src / "manifest.json").is_file() and not any(src.glob("*.manifest.json")):
         return False
-    shutil.copytree(src, dst, copy_function=shutil.copy2, dirs_exist_ok=False)
+    tmp = dst.with_name(f".{dst.name}.copying")  # renamed when complete
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp, copy_function=shutil.copy2)
+    tmp.rename(dst)
     return True
+
+
+def write_json(path: Path, value: Any) -> None:
+    """Write ``value`` as JSON atomically."""
+    from pipeline.store import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(value, indent=1, default=str))
 
 
 def run_row(
@@ -218,16 +229,17 @@ def run_row(
     workdir = out / row_key(settings)
     row_project = dataclasses.replace(project, stages=stages, workdir=workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / "row.json").write_text(json.dumps({"stages": stages}, indent=1, default=str))
+    write_json(workdir / "row.json", {"stages": stages})
     if base is not None and base != workdir:
         base_settings = json.loads((base / "settings.json").read_text())
         for name in reuse:
-            # Only a stage whose settings, and whose upstream stages' settings, match the
-            # base's can be fresh there; the runner checks the rest.
+            # A table's reuse list runs from the first stage down (segment, discover,
+            # heatmaps), so a stage is copied only with its upstream stages; one whose
+            # settings differ would be stale anyway. The runner's freshness check decides.
             if settings.get(name) == base_settings.get(name) and not (workdir / name).exists():
                 if copy_stage(base / name, workdir / name):
                     log.info("%s: %s copied from the base run", workdir.name, name)
-    (workdir / "settings.json").write_text(json.dumps(settings, indent=1, default=str))
+    write_json(workdir / "settings.json", settings)
     t0 = time.perf_counter()
     manifests = Runner(row_project).run()
     seconds = time.perf_counter() - t0
@@ -315,10 +327,7 @@ def ablations(
                 )
             )
             log.info("%s / %s: %s", name, row.label, results[-1])
-    from pipeline.store import atomic_path
-
-    with atomic_path(out / "ablations.json") as tmp:
-        tmp.write_text(json.dumps([dataclasses.asdict(r) for r in results], indent=1))
+    write_json(out / "ablations.json", [dataclasses.asdict(r) for r in results])
     return results
 
 
