@@ -35,8 +35,9 @@ rows), and the runner's freshness check then re-runs only what the row changed.
 ``--steps`` is the discovery budget per row (``--epochs`` epochs of ``steps / epochs``
 steps; without it the project's own); ``--seeds`` the classifier seeds. Each row prints the
 keypoint-regression %-MSE on the test videos with the mask-centroid baseline beside it, the
-MAP (mean +- std over the classifier seeds) when the project has labels, the wall time of
-the stages the row ran itself, the budget, and the paper's figure where DESIGN.md has one
+MAP (mean +- std over the classifier seeds) when the project has labels, the wall time
+(from the stage manifests) of the stages the row computed itself and of those it shares
+with the base run, the budget, and the paper's figure where DESIGN.md has one
 for that row: the paper's headline numbers are of its full method (tracked masks,
 structural difference, both losses, 256 px), so only those rows get one, for scale; the
 paper's per-ablation figures are not in DESIGN.md and are not made up here. The rows are
@@ -52,7 +53,6 @@ import logging
 import math
 import shutil
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -155,7 +155,8 @@ class Result:
     map_mean: float | None = None
     map_std: float | None = None
     seeds: int = 0
-    seconds: float = 0.0
+    seconds: float = 0.0  # the stages the row computed itself
+    shared_seconds: float = 0.0  # the stages it took from the base run
     ran: list[str] = field(default_factory=list)
     paper_pct_mse: float | None = None
     paper_map: float | None = None
@@ -220,8 +221,12 @@ def run_row(
     out: Path,
     base: Path | None,
     reuse: tuple[str, ...],
-) -> tuple[Path, list[str], float, dict[str, dict]]:
-    """Run one row's project in its own work directory; returns (workdir, stages run, s, settings)."""
+) -> tuple[Path, list[str], float, float, dict[str, dict]]:
+    """Run one row's project in its own work directory.
+
+    Returns its work directory, the stages it computed itself and their seconds, the seconds
+    of the stages it shares with the base run, and its resolved settings.
+    """
     from pipeline.runner import Runner
 
     stages = merge(project.stages, changes)
@@ -240,11 +245,29 @@ def run_row(
                 if copy_stage(base / name, workdir / name):
                     log.info("%s: %s copied from the base run", workdir.name, name)
     write_json(workdir / "settings.json", settings)
-    t0 = time.perf_counter()
-    manifests = Runner(row_project).run()
-    seconds = time.perf_counter() - t0
-    ran = sorted({m["stage"] for m in manifests if isinstance(m, dict) and "stage" in m})
-    return workdir, ran, seconds, settings
+    Runner(row_project).run()
+    ran, seconds, shared = stage_seconds(workdir, base)
+    return workdir, ran, seconds, shared, settings
+
+
+def stage_seconds(workdir: Path, base: Path | None) -> tuple[list[str], float, float]:
+    """The stages a row computed itself, their seconds, and the seconds of those it shares.
+
+    Read from the stage manifests, so a re-run of the table reports the same: a manifest
+    that is the base run's (copied, same finish time) is shared, every other one the row's own.
+    """
+    own: set[str] = set()
+    seconds = shared = 0.0
+    for path in sorted(workdir.glob("*/*manifest.json")):
+        man = json.loads(path.read_text())
+        donor = None if base is None or base == workdir else base / path.relative_to(workdir)
+        if donor is not None and donor.is_file():
+            if json.loads(donor.read_text()).get("finished") == man.get("finished"):
+                shared += float(man.get("seconds", 0.0))
+                continue
+        own.add(man["stage"])
+        seconds += float(man.get("seconds", 0.0))
+    return sorted(own), seconds, shared
 
 
 def read_metrics(workdir: Path) -> dict[str, float]:
@@ -291,7 +314,7 @@ def ablations(
     all_tables = tables(sizes or [64, 128], curriculum_epoch)
     labelled = has_labels(project)
     paper = PAPER.get(dataset or "", {})
-    base, _, _, _ = run_row(project, {}, out, None, ())
+    base = run_row(project, {}, out, None, ())[0]
     log.info("base run: %s", base)
     results = []
     for name in names:
@@ -300,7 +323,9 @@ def ablations(
             log.warning("table %s: the test videos have no behaviour labels; skipped", name)
             continue
         for row in table.rows:
-            workdir, ran, seconds, settings = run_row(project, row.changes, out, base, table.reuse)
+            workdir, ran, seconds, shared, settings = run_row(
+                project, row.changes, out, base, table.reuse
+            )
             metrics = read_metrics(workdir)
             d = settings["discover"]
             total = None if d["steps_per_epoch"] is None else d["epochs"] * d["steps_per_epoch"]
@@ -319,6 +344,7 @@ def ablations(
                     map_std=_number(metrics.get("MAP_std")),
                     seeds=len(settings["classify"]["seeds"]) if labelled else 0,
                     seconds=round(seconds, 1),
+                    shared_seconds=round(shared, 1),
                     ran=ran,
                     paper_pct_mse=paper.get("pct_mse", {}).get("bkind-multi")
                     if row.paper
@@ -338,8 +364,9 @@ def print_tables(results: list[Result], out=None) -> None:
         rows = [r for r in results if r.table == name]
         print(f"\n### {name}\n", file=out)
         print(
-            "| row | %-MSE | mask-centroid %-MSE | MAP (mean +- std, seeds) | wall s "
-            "| stages run | budget (steps) | paper %-MSE / MAP |",
+            "| row | %-MSE | mask-centroid %-MSE | MAP (mean +- std, seeds) "
+            "| wall s (own + shared) | stages run by the row | budget (steps) "
+            "| paper %-MSE / MAP |",
             file=out,
         )
         print("|---|---|---|---|---|---|---|---|", file=out)
@@ -353,8 +380,9 @@ def print_tables(results: list[Result], out=None) -> None:
                 else f"{fmt(r.paper_pct_mse)} / {fmt(r.paper_map)}"
             )
             print(
-                f"| {r.row} | {fmt(r.pct_mse)} | {fmt(r.centroid)} | {cls} | {r.seconds:.0f} "
-                f"| {', '.join(r.ran) or 'none (reused)'} "
+                f"| {r.row} | {fmt(r.pct_mse, 4)} | {fmt(r.centroid, 4)} | {cls} "
+                f"| {r.seconds:.0f} + {r.shared_seconds:.0f} "
+                f"| {', '.join(r.ran) or 'none'} "
                 f"| {'project' if r.steps is None else r.steps} | {paper} |",
                 file=out,
             )

@@ -69,13 +69,16 @@ def test_tables_run_from_shared_upstream_stages(project, tmp_path, capsys):
         assert math.isfinite(r["map_mean"]) and r["seeds"] == 2, r
     # the project's own settings run once: rows equal to them reuse the base run entirely
     base = by[("segmentation", "tracked")]
+    assert base["ran"] == ["classify", "discover", "evaluate", "features", "heatmaps", "segment"]
+    assert base["seconds"] > 0 and base["shared_seconds"] == 0
     for key in [("target", "structural difference"), ("image_size", "32 px")]:
-        assert by[key]["workdir"] == base["workdir"] and by[key]["ran"] == []
+        assert by[key]["workdir"] == base["workdir"] and by[key]["ran"] == base["ran"]
         assert by[key]["pct_mse"] == base["pct_mse"]
     # discovery rows reuse the segment output; classifier-input rows the keypoints too
     assert "segment" in by[("segmentation", "frame-by-frame")]["ran"]
     for key in [("target", "image"), ("target", "image in bbox")]:
         assert "discover" in by[key]["ran"] and "segment" not in by[key]["ran"], by[key]
+        assert by[key]["shared_seconds"] > 0  # the base run's segment time
         assert by[key]["centroid"] == base["centroid"]  # the same masks
     for key in [("inputs", "pose"), ("inputs", "+conf"), ("inputs", "+cov")]:
         assert set(by[key]["ran"]) == {"features", "classify", "evaluate"}, by[key]
@@ -83,6 +86,10 @@ def test_tables_run_from_shared_upstream_stages(project, tmp_path, capsys):
     assert len({r["workdir"] for r in rows}) == 7
     out = capsys.readouterr().out
     assert "### inputs" in out and "| +cov |" in out and "| frame-by-frame |" in out
+    # a second run finds every row fresh and reports the same rows, times included
+    assert ab.main(args) == 0
+    again = json.loads((tmp_path / "runs" / "ablations.json").read_text())
+    assert again == rows
 
 
 def test_loss_and_size_rows_vary_one_setting_each():
@@ -106,20 +113,39 @@ def test_loss_and_size_rows_vary_one_setting_each():
 
 def test_print_tables_shows_the_papers_figure_only_for_its_full_method():
     ab = load_runner("ablations")
+    both = dict(pct_mse=0.1, centroid=0.2, map_mean=0.5, map_std=0.01, seeds=3, seconds=12.0)
     rows = [
         ab.Result(
-            "losses", "both", "", "w", 600, 0.1, 0.2, 0.5, 0.01, 3, 12.0, ["discover"], 0.115, 0.768
+            "losses",
+            "both",
+            "",
+            "w",
+            600,
+            **both,
+            shared_seconds=5.0,
+            ran=["discover"],
+            paper_pct_mse=0.115,
+            paper_map=0.768,
         ),
-        ab.Result("losses", "+ separation", "", "w2", 600, 0.1, 0.2, None, None, 0, 12.0, []),
+        ab.Result(
+            "losses",
+            "+ separation",
+            "",
+            "w2",
+            600,
+            pct_mse=0.0394,
+            centroid=0.2,
+            shared_seconds=17.0,
+        ),
     ]
     buf = io.StringIO()
     ab.print_tables(rows, buf)
     text = buf.getvalue()
     assert (
-        "| both | 0.100 | 0.200 | 0.500 +- 0.010 (3) | 12 | discover | 600 | 0.115 / 0.768 |"
+        "| both | 0.1000 | 0.2000 | 0.500 +- 0.010 (3) | 12 + 5 | discover | 600 | 0.115 / 0.768 |"
         in text
     )
-    assert "| + separation | 0.100 | 0.200 | - | 12 | none (reused) | 600 | - |" in text
+    assert "| + separation | 0.0394 | 0.2000 | - | 0 + 17 | none | 600 | - |" in text
 
 
 def test_unknown_table_is_refused(project):
