@@ -26,11 +26,13 @@ from pipeline.masks import (
 )
 from pipeline.progress import progress
 from pipeline.stage import StageContext
+from pipeline.store import atomic_write_bytes
 from pipeline.video import Clip, iter_frames, prefetch, probe, source_range
-from stages.segment import RELINKED, SegmentConfig
+from stages.segment import ABSENT, RELINKED, SegmentConfig
 from stages.segment.background import SegmentError, fit_background
 from stages.segment.heading import heading_lag
 from stages.segment.measure import ABSENT_SHAPE, TrackRows, core_shape, measure
+from stages.segment.quality import ContactSheet, quality_table, quality_warning, untracked_area
 from stages.segment.tracking import Tracker, relink
 
 log = logging.getLogger(__name__)
@@ -79,7 +81,21 @@ def run(ctx: StageContext) -> None:
             masks_writer=lambda: ctx.table_writer("masks"),
             fps=ctx.video.fps,
         )
-    ctx.write_table("tracks", info.pop("tracks"))
+    tracks = info.pop("tracks")
+    ctx.write_table("tracks", tracks)
+    untracked = info.pop("untracked", None)
+    fps = info.pop("fps")
+    quality = quality_table(
+        ctx.video.id, tracks, ctx.project.agents, fps, info.get("animal_area"), untracked
+    )
+    ctx.write_table("quality", quality)
+    sheet = info.pop("sheet", None)
+    if sheet is not None:
+        ctx.record_file(atomic_write_bytes(ctx.out_dir / f"{ctx.video.id}.sheet.png", sheet))
+    warning = quality_warning(ctx.video.id, quality)
+    if warning is not None:
+        log.warning("%s", warning)
+        info["warning"] = warning
     info["seconds"] = round(time.perf_counter() - t0, 3)
     ctx.info.update(info)
 
@@ -253,7 +269,9 @@ def segment_video(
         split_thin=config.split_thin,
     )
     video_info = probe(source, fps)
+    untracked = []  # per frame: foreground where no agent is (see stages.segment.quality)
     n_hint = video_info.n_frames if stop is None else stop
+    sheet = ContactSheet(keep if keep is not None else max(1, n_hint - skip))
     t_fit = time.perf_counter()
     spool = _ProvisionalMasks(work_dir, video_id, model.height, model.width, n_agents)
     shapes: list[list] = []  # per frame: per provisional slot (Shape, score, flags)
@@ -297,8 +315,11 @@ def segment_video(
                 bright = float(gray[seg.y0 : y1, seg.x0 : x1][seg.mask].mean())
                 ff.append((shape.area, bright, shape.major))
                 fg.append(o.group)
+            untracked.append(untracked_area(blobs, placed))
             if i >= skip and (keep is None or i < skip + keep):  # context frames: no masks
                 spool.add(i, placed)
+                flags = [o.flags | (ABSENT if o.segment is None else 0) for o in obs]
+                sheet.offer(i - skip, i, gray, placed, sheet.badness(flags))
             shapes.append(row)
             cx.append(fx)
             cy.append(fy)
@@ -354,6 +375,9 @@ def segment_video(
     t_end = time.perf_counter()
     return {
         "tracks": tracks,
+        "untracked": np.array(untracked[skip : skip + n_frames]),
+        "sheet": sheet.png(mapping, model.height, model.width),
+        "fps": video_info.fps,
         "frames": n_frames,
         "method": "background",
         "background": config.background,
