@@ -41,6 +41,7 @@ from pipeline.video import iter_frames, prefetch, probe, source_range
 from stages.segment import MERGED, UNCERTAIN, SegmentConfig
 from stages.segment.background import Blob, SegmentError, fit_background
 from stages.segment.measure import ABSENT_SHAPE, TrackRows, core_shape, measure
+from stages.segment.quality import untracked_area
 from stages.segment.run import MIN_FRAMES, _check_agent_count
 from stages.segment.tracking import Segment, split_kmeans
 
@@ -120,7 +121,8 @@ def segment_video_framewise(
     A dict of run facts for the manifest, plus ``"tracks"``: the tracks table.
     """
     t_start = time.perf_counter()
-    length = probe(path, fps).n_frames
+    video_info = probe(path, fps)
+    length = video_info.n_frames
     if 0 < length < MIN_FRAMES:
         raise SegmentError(
             f"{path}: the video is too short for method 'background' ({length} frame(s); a "
@@ -150,6 +152,7 @@ def segment_video_framewise(
     rows = TrackRows(video_id)
     axes: list[float] = []  # the heading column: each row's axis angle, no sign resolved
     detected: list[int] = []
+    untracked: list[int] = []  # per frame: foreground where no agent is (quality summary)
     pending: list[tuple[int, bytes]] = []
 
     def flush(writer) -> None:
@@ -201,6 +204,7 @@ def segment_video_framewise(
                     flags = (MERGED if seg.merged else 0) | (UNCERTAIN if seg.uncertain else 0)
                     rows.add(i, slot, shape, 1.0, flags, axis)
                     axes.append((axis or shape).angle)
+                untracked.append(untracked_area(blobs, placed))
                 if png is not None:
                     pending.append((i, png.encode(placed)))
                 else:
@@ -228,6 +232,8 @@ def segment_video_framewise(
     flags = tracks.column("flags").to_numpy()
     return {
         "tracks": tracks,
+        "untracked": np.array(untracked),
+        "fps": video_info.fps,
         "frames": n_frames,
         "method": "background",
         "tracking": False,

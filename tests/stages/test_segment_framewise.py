@@ -84,6 +84,7 @@ def test_framewise_keeps_the_contract_and_loses_identities(orbit, tmp_path):
     assert np.isfinite(heading).all()
     assert (heading > -math.pi / 2 - 1e-6).all() and (heading <= math.pi / 2 + 1e-6).all()
     assert (df["score"] == 1.0).all()
+    assert (out / "v.quality.parquet").is_file()  # the quality summary, as for tracked masks
 
     # the masks are as good as the tracker's; the identities are not
     fw, tr = (
