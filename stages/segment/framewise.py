@@ -37,12 +37,12 @@ import pyarrow as pa
 
 from pipeline.masks import MASKS_SCHEMA, SparseLabelPng, encode_label_map
 from pipeline.progress import progress
-from pipeline.video import iter_frames, prefetch, probe, source_range
+from pipeline.video import iter_frames, prefetch, probe
 from stages.segment import MERGED, UNCERTAIN, SegmentConfig
-from stages.segment.background import Blob, SegmentError, fit_background
-from stages.segment.measure import ABSENT_SHAPE, TrackRows, core_shape, measure
+from stages.segment.background import Blob, SegmentError
+from stages.segment.measure import ABSENT_SHAPE, TrackRows
 from stages.segment.quality import untracked_area
-from stages.segment.run import MIN_FRAMES, _check_agent_count
+from stages.segment.run import _check_agent_count, fit_model, no_animal_error, segment_shape
 from stages.segment.tracking import Segment, split_kmeans
 
 log = logging.getLogger(__name__)
@@ -123,30 +123,7 @@ def segment_video_framewise(
     t_start = time.perf_counter()
     video_info = probe(path, fps)
     length = video_info.n_frames
-    if 0 < length < MIN_FRAMES:
-        raise SegmentError(
-            f"{path}: the video is too short for method 'background' ({length} frame(s); a "
-            f"background model needs at least {MIN_FRAMES} frames in which the animals move)"
-        )
-    background_from = source_range(path)[0] if config.background_scope == "file" else path
-    model = fit_background(
-        background_from,
-        n_agents,
-        method=config.background,
-        n_samples=config.background_frames,
-        polarity=config.polarity,
-        threshold=config.threshold,
-        low_threshold=config.low_threshold,
-        fill_holes=config.fill_holes,
-        edge_fraction=config.edge_fraction,
-        gain_compensation=config.gain_compensation,
-        open_radius=config.open_radius,
-        close_radius=config.close_radius,
-        roi=config.roi,
-        roi_mask=roi_mask,
-        animal_area=config.animal_area,
-        min_area_fraction=config.min_area_fraction,
-    )
+    model = fit_model(path, length, n_agents, config, roi_mask)
     t_fit = time.perf_counter()
     png = SparseLabelPng(model.height, model.width) if n_agents < 256 else None
     rows = TrackRows(video_id)
@@ -195,12 +172,7 @@ def segment_video_framewise(
                         continue
                     seg = segs[slot - 1]
                     placed.append((slot, seg.x0, seg.y0, seg.mask))
-                    shape = measure(seg.mask, seg.x0, seg.y0)
-                    axis = None
-                    if config.heading_axis == "core":
-                        y1, x1 = seg.y0 + seg.mask.shape[0], seg.x0 + seg.mask.shape[1]
-                        seeds = fore.seeds(seg.x0, seg.y0, x1, y1)
-                        axis = core_shape(seg.mask, seeds, seg.x0, seg.y0)
+                    shape, axis = segment_shape(seg, fore, config.heading_axis)
                     flags = (MERGED if seg.merged else 0) | (UNCERTAIN if seg.uncertain else 0)
                     rows.add(i, slot, shape, 1.0, flags, axis)
                     axes.append((axis or shape).angle)
@@ -217,11 +189,7 @@ def segment_video_framewise(
             if n_frames == 0:
                 raise SegmentError(f"{path}: the video has no frames")
             if all(math.isnan(a) for a in axes):  # before the masks are committed
-                raise SegmentError(
-                    f"{path}: no animal found in any of {n_frames} frames (polarity "
-                    f"{model.polarity}, threshold {model.threshold:.1f}, animal area "
-                    f"{model.animal_area:.0f} px): set stages.segment polarity / threshold / roi"
-                )
+                raise no_animal_error(path, n_frames, model)
             flush(writer)
     finally:
         cv2.setNumThreads(cv_threads)

@@ -29,7 +29,7 @@ from pipeline.stage import StageContext
 from pipeline.store import atomic_write_bytes
 from pipeline.video import Clip, iter_frames, prefetch, probe, source_range
 from stages.segment import ABSENT, RELINKED, SegmentConfig
-from stages.segment.background import SegmentError, fit_background
+from stages.segment.background import BackgroundModel, SegmentError, fit_background
 from stages.segment.heading import heading_lag
 from stages.segment.measure import ABSENT_SHAPE, TrackRows, core_shape, measure
 from stages.segment.quality import ContactSheet, quality_table, quality_warning, untracked_area
@@ -228,34 +228,8 @@ def segment_video(
     """
     t_start = time.perf_counter()
     length = probe(path, fps).n_frames if stop is None else stop
-    if 0 < length < MIN_FRAMES:
-        # A median of one or two frames is those frames: every animal would be background.
-        raise SegmentError(
-            f"{path}: the video is too short for method 'background' ({length} frame(s); a "
-            f"background model needs at least {MIN_FRAMES} frames in which the animals move)"
-        )
     source, skip, keep = _with_context(path, config.heading_context if stop is None else 0)
-    background_from = path
-    if config.background_scope == "file":  # a frame range's whole file
-        background_from = source_range(path)[0]
-    model = fit_background(
-        background_from,
-        n_agents,
-        method=config.background,
-        n_samples=config.background_frames,
-        polarity=config.polarity,
-        threshold=config.threshold,
-        low_threshold=config.low_threshold,
-        fill_holes=config.fill_holes,
-        edge_fraction=config.edge_fraction,
-        gain_compensation=config.gain_compensation,
-        open_radius=config.open_radius,
-        close_radius=config.close_radius,
-        roi=config.roi,
-        roi_mask=roi_mask,
-        animal_area=config.animal_area,
-        min_area_fraction=config.min_area_fraction,
-    )
+    model = fit_model(path, length, n_agents, config, roi_mask)
     tracker = Tracker(
         n_agents,
         model.animal_area,
@@ -304,11 +278,7 @@ def segment_video(
                     continue
                 y1, x1 = seg.y0 + seg.mask.shape[0], seg.x0 + seg.mask.shape[1]
                 placed.append((slot, seg.x0, seg.y0, seg.mask))
-                shape = measure(seg.mask, seg.x0, seg.y0)
-                axis = None
-                if config.heading_axis == "core":
-                    seeds = fore.seeds(seg.x0, seg.y0, x1, y1)
-                    axis = core_shape(seg.mask, seeds, seg.x0, seg.y0)
+                shape, axis = segment_shape(seg, fore, config.heading_axis)
                 row.append((shape, math.exp(-o.cost), o.flags, axis))
                 fx.append(shape.cx)
                 fy.append(shape.cy)
@@ -334,11 +304,7 @@ def segment_video(
         cx_a, cy_a = np.array(cx, float), np.array(cy, float)
         found = int(np.isfinite(cx_a).sum())
         if found == 0:
-            raise SegmentError(
-                f"{path}: no animal found in any of {n_frames} frames (polarity "
-                f"{model.polarity}, threshold {model.threshold:.1f}, animal area "
-                f"{model.animal_area:.0f} px): set stages.segment polarity / threshold / roi"
-            )
+            raise no_animal_error(path, n_frames, model)
         if config.relink:
             mapping, swaps = relink(
                 cx_a,
@@ -395,6 +361,61 @@ def segment_video(
             "write_s": round(t_end - t_relink, 3),
         },
     }
+
+
+def fit_model(
+    path, length: int, n_agents: int, config: SegmentConfig, roi_mask: Path | None
+) -> BackgroundModel:
+    """The background model of a video of ``length`` frames, with the stage's settings.
+
+    Raises :class:`SegmentError` for a video too short to hold a background (a median of one
+    or two frames is those frames: every animal would be background).
+    """
+    if 0 < length < MIN_FRAMES:
+        raise SegmentError(
+            f"{path}: the video is too short for method 'background' ({length} frame(s); a "
+            f"background model needs at least {MIN_FRAMES} frames in which the animals move)"
+        )
+    background_from = path
+    if config.background_scope == "file":  # a frame range's whole file
+        background_from = source_range(path)[0]
+    return fit_background(
+        background_from,
+        n_agents,
+        method=config.background,
+        n_samples=config.background_frames,
+        polarity=config.polarity,
+        threshold=config.threshold,
+        low_threshold=config.low_threshold,
+        fill_holes=config.fill_holes,
+        edge_fraction=config.edge_fraction,
+        gain_compensation=config.gain_compensation,
+        open_radius=config.open_radius,
+        close_radius=config.close_radius,
+        roi=config.roi,
+        roi_mask=roi_mask,
+        animal_area=config.animal_area,
+        min_area_fraction=config.min_area_fraction,
+    )
+
+
+def segment_shape(seg, fore, heading_axis: str):
+    """The :class:`Shape` of one detected segment and, with ``heading_axis: core``, the axis
+    of its body core (``None`` otherwise)."""
+    shape = measure(seg.mask, seg.x0, seg.y0)
+    if heading_axis != "core":
+        return shape, None
+    y1, x1 = seg.y0 + seg.mask.shape[0], seg.x0 + seg.mask.shape[1]
+    return shape, core_shape(seg.mask, fore.seeds(seg.x0, seg.y0, x1, y1), seg.x0, seg.y0)
+
+
+def no_animal_error(path, n_frames: int, model: BackgroundModel) -> SegmentError:
+    """The error of a pass that found no animal in any frame, with the settings to change."""
+    return SegmentError(
+        f"{path}: no animal found in any of {n_frames} frames (polarity "
+        f"{model.polarity}, threshold {model.threshold:.1f}, animal area "
+        f"{model.animal_area:.0f} px): set stages.segment polarity / threshold / roi"
+    )
 
 
 def _check_agent_count(detected: list[int], n_agents: int, mode: str, path) -> None:
