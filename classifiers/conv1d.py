@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from classifiers.balance import class_weights
 from pipeline.progress import progress
 
 logger = logging.getLogger(__name__)
@@ -271,11 +272,10 @@ def loss_function(targets: torch.Tensor, n_classes: int, params: Conv1DParams) -
         return nn.BCEWithLogitsLoss(pos_weight=(len(targets) - pos) / pos.clamp(min=1))
     if params.class_weight == "none":
         return nn.CrossEntropyLoss()
-    counts = torch.bincount(targets, minlength=n_classes).double()
-    seen = counts > 0
-    weight = torch.zeros(n_classes, dtype=torch.float64, device=targets.device)
-    weight[seen] = len(targets) / (seen.sum() * counts[seen])
-    return nn.CrossEntropyLoss(weight=weight.float())
+    weight = class_weights(targets.cpu().numpy(), n_classes)
+    return nn.CrossEntropyLoss(
+        weight=torch.as_tensor(weight, dtype=torch.float32, device=targets.device)
+    )
 
 
 def train_conv1d(

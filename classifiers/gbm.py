@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from classifiers.balance import class_weights
 from pipeline.errors import BkindError
 
 logger = logging.getLogger(__name__)
@@ -250,15 +251,6 @@ class GBMClassifier:
             trees,
             state["edges"].numpy(),
         )
-
-
-def class_weights(y: np.ndarray, n_classes: int) -> np.ndarray:
-    """Per-class weights ``n / (C_seen * n_c)`` of the labelled frames ``y`` (0 for unseen)."""
-    counts = np.bincount(y, minlength=n_classes).astype(np.float64)
-    seen = counts > 0
-    w = np.zeros(n_classes)
-    w[seen] = len(y) / (seen.sum() * counts[seen])
-    return w
 
 
 def _log_loss(clf: GBMClassifier, x: np.ndarray, y: np.ndarray) -> float:

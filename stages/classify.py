@@ -204,6 +204,7 @@ STAGE = Stage(
     code=(
         "stages.classify",
         "classifiers.conv1d",
+        "classifiers.balance",
         "classifiers.gbm",
         "classifiers.validation",
         "evaluation.metrics",

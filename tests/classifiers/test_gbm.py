@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
+from classifiers.balance import class_weights
 from classifiers.gbm import (
     CHUNK,
     GBMClassifier,
     GBMParams,
-    class_weights,
     train_gbm,
     window_features,
 )
