@@ -69,16 +69,23 @@ def _type_name(t: pa.DataType) -> str:
     return "text" if pa.types.is_string(t) or pa.types.is_large_string(t) else str(t)
 
 
-def _integers(table: pa.Table, column: str, path: Path | str, what: str) -> np.ndarray:
-    """The integer values of ``column``; an error names a non-integer type or value."""
+def _numeric_column(
+    table: pa.Table, column: str, path: Path | str, what: str, holds: str
+) -> pa.ChunkedArray:
+    """``column`` when it holds integers or floats; an error names its type and a value."""
     col = table.column(column)
     if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
         example = next((v for v in col.to_pylist() if v is not None), None)
         raise InputError(
             f"{path}: {what} column {column!r} holds {_type_name(col.type)} values "
-            f"(e.g. {example!r}); "
-            "it must hold integer frame numbers"
+            f"(e.g. {example!r}); it must hold {holds}"
         )
+    return col
+
+
+def _integers(table: pa.Table, column: str, path: Path | str, what: str) -> np.ndarray:
+    """The integer values of ``column``; an error names a non-integer type or value."""
+    col = _numeric_column(table, column, path, what, "integer frame numbers")
     if col.null_count:
         raise InputError(f"{path}: {what} column {column!r} has {col.null_count} empty value(s)")
     values = col.to_numpy(zero_copy_only=False)
@@ -94,14 +101,7 @@ def _integers(table: pa.Table, column: str, path: Path | str, what: str) -> np.n
 
 def _numbers(table: pa.Table, column: str, path: Path | str, what: str) -> np.ndarray:
     """The values of a numeric column as float64 (nulls as NaN)."""
-    col = table.column(column)
-    if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
-        example = next((v for v in col.to_pylist() if v is not None), None)
-        raise InputError(
-            f"{path}: {what} column {column!r} holds {_type_name(col.type)} values "
-            f"(e.g. {example!r}); "
-            "it must hold numbers (pixels)"
-        )
+    col = _numeric_column(table, column, path, what, "numbers (pixels)")
     return col.to_numpy(zero_copy_only=False).astype(np.float64)
 
 
