@@ -38,79 +38,10 @@ import torch
 from torch import nn
 
 from classifiers.balance import class_weights
+from classifiers.params import Conv1DParams
 from pipeline.progress import progress
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class Conv1DParams:
-    """Hyper-parameters of the 1D-conv classifier (defaults: the CalMS21 baseline).
-
-    Attributes
-    ----------
-    window
-        Frames on each side of the classified frame.
-    stride
-        Step between the frames of a window.
-    channels
-        Output channels of the convolution blocks (one block per entry).
-    kernel_size
-        Temporal kernel size of every convolution.
-    dropout
-        Dropout probability after every block.
-    epochs, batch_size, lr
-        Adam training schedule.
-    multilabel
-        Independent sigmoid per behaviour instead of one softmax.
-    class_weight
-        ``"balanced"``: the cross-entropy weighs each behaviour by ``n / (C * n_c)`` of its
-        train frames (multi-label: positives by ``negatives / positives``); ``"none"``: the
-        CalMS21 baseline's unweighted loss.
-    """
-
-    window: int = 100
-    stride: int = 2
-    channels: tuple[int, ...] = (128, 64, 32)
-    kernel_size: int = 5
-    dropout: float = 0.5
-    epochs: int = 15
-    batch_size: int = 128
-    lr: float = 1e-3
-    multilabel: bool = False
-    class_weight: str = "none"
-
-    def __post_init__(self) -> None:
-        if self.class_weight not in ("balanced", "none"):
-            raise ValueError(f"class_weight must be balanced or none, got {self.class_weight!r}")
-        if self.window < 0 or self.stride < 1:
-            raise ValueError(
-                f"window must be >= 0 and stride >= 1 (got {self.window}, {self.stride})"
-            )
-        if not self.channels or min(self.channels) < 1:
-            raise ValueError(f"channels must be a non-empty list of positive ints: {self.channels}")
-        if self.kernel_size < 1 or self.kernel_size % 2 == 0:
-            raise ValueError(f"kernel_size must be odd and positive, got {self.kernel_size}")
-        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
-            raise ValueError("epochs, batch_size and lr must be positive")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
-        if self.n_steps >> len(self.channels) < 1:
-            raise ValueError(
-                f"a window of {self.n_steps} steps is too short for {len(self.channels)} "
-                "max-pool halvings; widen the window or use fewer blocks"
-            )
-
-    @property
-    def offsets(self) -> np.ndarray:
-        """Frame offsets of one window, symmetric around 0."""
-        half = self.window // self.stride
-        return self.stride * np.arange(-half, half + 1, dtype=np.int64)
-
-    @property
-    def n_steps(self) -> int:
-        """Time steps per window."""
-        return 2 * (self.window // self.stride) + 1
 
 
 class Conv1DNet(nn.Module):

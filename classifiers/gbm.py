@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from classifiers.balance import class_weights
+from classifiers.params import GBMParams
 from pipeline.errors import BkindError
 
 logger = logging.getLogger(__name__)
@@ -42,47 +43,6 @@ logger = logging.getLogger(__name__)
 NODE_FIELDS = ("value", "feature_idx", "num_threshold", "missing_go_to_left", "left", "right")
 CHUNK = 4096  # frames of windowed features held at once when predicting
 MAX_BINS = 255  # scikit-learn's largest number of bins for non-missing values
-
-
-@dataclass(frozen=True)
-class GBMParams:
-    """Hyper-parameters of the gradient-boosted classifier.
-
-    Attributes
-    ----------
-    windows
-        Half-widths (frames) of the windows whose mean, std and change describe a frame.
-    max_iter, learning_rate, max_leaf_nodes, l2_regularization
-        Boosting schedule and tree size (scikit-learn's names).
-    class_weight
-        ``"balanced"``: each behaviour's frames weigh ``n / (C * n_c)``; ``"none"``: 1.
-    train_stride
-        Train on every ``train_stride``-th labelled frame (neighbouring frames are nearly
-        copies of each other; a stride of 2 halves the cost and loses little).
-    """
-
-    windows: tuple[int, ...] = (8, 32)
-    max_iter: int = 100
-    learning_rate: float = 0.1
-    max_leaf_nodes: int = 15
-    l2_regularization: float = 1.0
-    class_weight: str = "balanced"
-    train_stride: int = 2
-
-    def __post_init__(self) -> None:
-        if not self.windows or min(self.windows) < 1:
-            raise ValueError(f"windows must be positive half-widths, got {list(self.windows)}")
-        if self.max_iter < 1 or self.max_leaf_nodes < 2 or self.train_stride < 1:
-            raise ValueError("max_iter, train_stride must be >= 1 and max_leaf_nodes >= 2")
-        if not 0 < self.learning_rate <= 1 or self.l2_regularization < 0:
-            raise ValueError("learning_rate must be in (0, 1] and l2_regularization >= 0")
-        if self.class_weight not in ("balanced", "none"):
-            raise ValueError(f"class_weight must be balanced or none, got {self.class_weight!r}")
-
-    @property
-    def margin(self) -> int:
-        """Frames each side that one frame's windowed features read."""
-        return max(self.windows)
 
 
 def _window_sums(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -140,8 +140,8 @@ class ClassifyConfig:
         return self.class_weight == "balanced"
 
     def conv1d_params(self):
-        """The :class:`~classifiers.conv1d.Conv1DParams` of these settings."""
-        from classifiers.conv1d import Conv1DParams
+        """The :class:`~classifiers.params.Conv1DParams` of these settings."""
+        from classifiers.params import Conv1DParams
 
         return Conv1DParams(
             window=self.window,
@@ -157,8 +157,8 @@ class ClassifyConfig:
         )
 
     def gbm_params(self):
-        """The :class:`~classifiers.gbm.GBMParams` of these settings."""
-        from classifiers.gbm import GBMParams
+        """The :class:`~classifiers.params.GBMParams` of these settings."""
+        from classifiers.params import GBMParams
 
         return GBMParams(
             windows=tuple(self.gbm_windows),
@@ -205,6 +205,7 @@ STAGE = Stage(
         "stages.classify",
         "classifiers.conv1d",
         "classifiers.balance",
+        "classifiers.params",
         "classifiers.gbm",
         "classifiers.validation",
         "evaluation.metrics",
