@@ -227,7 +227,7 @@ def run_row(
     Returns its work directory, the stages it computed itself and their seconds, the seconds
     of the stages it shares with the base run, and its resolved settings.
     """
-    from pipeline.runner import Runner
+    from bkind.project import Runner
 
     stages = merge(project.stages, changes)
     settings = resolved(dataclasses.replace(project, stages=stages))
@@ -304,7 +304,7 @@ def ablations(
     dataset: str | None = None,
 ) -> list[Result]:
     """Run the named tables (module docstring); returns one result per row."""
-    from pipeline.config import load_project
+    from bkind.project import load_project
 
     project = load_project(project_path)
     common = merge(overrides, budget(steps, epochs))

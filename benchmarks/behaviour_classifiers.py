@@ -51,8 +51,7 @@ def world(root: Path, seed: int, frames: int, size: int) -> Path:
 
 def run_row(path: Path, classify: dict, evaluate: dict) -> tuple[pd.DataFrame, float]:
     """Run the project with these settings; return evaluate's metrics and classify's seconds."""
-    from pipeline.config import load_project
-    from pipeline.runner import Runner
+    from bkind.project import Runner, load_project
 
     data = yaml.safe_load(path.read_text())
     data["device"] = "cpu"

@@ -21,9 +21,8 @@ import torch
 import yaml
 from shared_data import flies  # benchmarks/ is on sys.path when run as a script
 
-from pipeline.config import load_project
+from bkind.project import Runner, load_project
 from pipeline.masks import iter_masks
-from pipeline.runner import Runner
 from pipeline.video import probe, read_frames
 from stages.discover import STAGE as DISCOVER
 from stages.discover import DiscoverConfig

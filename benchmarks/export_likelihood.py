@@ -42,10 +42,9 @@ def main() -> int:
     parser.add_argument("--threshold", type=float, default=0.6)
     args = parser.parse_args()
 
-    from pipeline.cli.export import body_length, export_video
-    from pipeline.config import load_project
+    from bkind.commands.export import body_length, export_video
+    from bkind.project import Runner, load_project
     from pipeline.formats import LIKELIHOOD_TOLERANCE
-    from pipeline.runner import Runner
     from pipeline.store import read_table
 
     rows = []

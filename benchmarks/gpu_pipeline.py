@@ -48,9 +48,8 @@ def prepare(out: Path, args: argparse.Namespace, device: str) -> Path:
     """A segmented synthetic project with a (briefly) trained discovery model."""
     import yaml
 
+    from bkind.project import Runner, load_project
     from evaluation.synth import SynthConfig, make_dataset
-    from pipeline.config import load_project
-    from pipeline.runner import Runner
 
     data_dir = out / "data"
     path = make_dataset(
@@ -218,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
         precisions = ["fp32", "bf16"] if torch.cuda.is_bf16_supported() else ["fp32"]
         compile_rows = not args.no_compile
 
-    from pipeline.config import load_project, stage_config
+    from bkind.project import load_project
+    from pipeline.config import stage_config
     from stages import STAGES
 
     path = prepare(args.out, args, device)

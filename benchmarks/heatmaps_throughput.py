@@ -51,7 +51,8 @@ def _child(project_path: str, video_id: str) -> None:
     """Run the heatmaps stage for one video in this (fresh) process; print a JSON line."""
     import torch
 
-    from pipeline.config import load_project, stage_config
+    from bkind.project import load_project
+    from pipeline.config import stage_config
     from pipeline.masks import iter_masks
     from pipeline.stage import StageContext
     from pipeline.video import iter_frames
@@ -136,9 +137,8 @@ def _prepare(out: Path, frames: int, short: int, size: int, width: int, height: 
     """A project with the long and the short video, segmented, and a briefly trained model."""
     import yaml
 
+    from bkind.project import Runner, load_project
     from evaluation.synth import SynthConfig, make_dataset
-    from pipeline.config import load_project
-    from pipeline.runner import Runner
 
     data = out / "data"
     if not (data / "project.yaml").is_file():

@@ -130,8 +130,7 @@ def run_and_read(path: Path) -> tuple[dict[str, float], float]:
     """Run every stale stage of the project at ``path``; return its headline metrics and seconds."""
     import pandas as pd
 
-    from pipeline.config import load_project
-    from pipeline.runner import Runner
+    from bkind.project import Runner, load_project
 
     project = load_project(path)
     t0 = time.perf_counter()

@@ -52,15 +52,14 @@ import yaml
 from scipy.optimize import linear_sum_assignment
 from shared_data import flies  # benchmarks/ is on sys.path when run as a script
 
+from bkind.project import Runner, load_project
 from evaluation.regression import (
     keypoint_regression,
     mask_centroid_inputs,
     mask_ellipse_inputs,
 )
-from pipeline.config import load_project
 from pipeline.formats.sleap import read_sleap, select_tracks
 from pipeline.masks import iter_masks
-from pipeline.runner import Runner
 from pipeline.video import iter_frames, probe, read_frames
 from stages.segment import STAGE as SEGMENT
 

@@ -332,7 +332,7 @@ def _frame_range(raw: Any, where: str) -> tuple[int, int | None]:
     return int(start), None if stop is None else int(stop)
 
 
-def load_project(path: str | Path, stages: typing.Sequence[Any] | None = None) -> Project:
+def load_project(path: str | Path, stages: typing.Sequence[Any]) -> Project:
     """Load and validate a project file.
 
     Parameters
@@ -340,9 +340,9 @@ def load_project(path: str | Path, stages: typing.Sequence[Any] | None = None) -
     path
         The YAML file.
     stages
-        The stage declarations whose config sections may appear under ``stages:``; defaults
-        to the product's stages (:data:`stages.STAGES`). Each section is validated against
-        its stage's config dataclass.
+        The stage declarations whose config sections may appear under ``stages:`` (the
+        framework does not know which stages exist: :func:`bkind.project.load_project` passes
+        the product's). Each section is validated against its stage's config dataclass.
 
     Raises
     ------
@@ -394,10 +394,6 @@ def load_project(path: str | Path, stages: typing.Sequence[Any] | None = None) -
                 f"{where}: videos[{i}].id: video id {v.id!r} differs from {videos[j].id!r} "
                 f"(videos[{j}]) only in case; their files would collide on macOS and Windows"
             )
-    if stages is None:
-        from stages import STAGES
-
-        stages = STAGES
     _check_file_names(videos, stages, where)
     by_name = {s.name: s for s in stages}
     sections = raw.get("stages") or {}

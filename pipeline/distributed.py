@@ -1,6 +1,6 @@
 """Multi-process training under ``torchrun``, keyed on its environment variables.
 
-``torchrun --nproc_per_node G -m pipeline run PROJECT.yaml --stage discover`` starts G
+``torchrun --nproc_per_node G -m bkind run PROJECT.yaml --stage discover`` starts G
 processes with ``RANK``, ``LOCAL_RANK`` and ``WORLD_SIZE`` set. Every rank runs the stage
 function (which wraps its model in DistributedDataParallel); rank 0 alone writes
 checkpoints, history, pictures and the manifest.

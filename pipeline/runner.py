@@ -135,7 +135,8 @@ class Runner:
     project
         The loaded project.
     stages
-        The stage declarations, in order (default: the product's).
+        The stage declarations, in order (the framework does not know which stages exist:
+        :class:`bkind.project.Runner` passes the product's).
     check_inputs
         Check the videos' side inputs before each :meth:`run` (see there). ``False`` only
         where the videos are stand-ins that cannot be opened (the tests' toy projects).
@@ -147,15 +148,11 @@ class Runner:
     def __init__(
         self,
         project: Project,
-        stages: Sequence[Stage] | None = None,
+        stages: Sequence[Stage],
         check_inputs: bool = True,
         verify: bool = False,
     ):
         self.check_inputs = check_inputs
-        if stages is None:
-            from stages import STAGES
-
-            stages = STAGES
         self.project = project
         self.stages = {s.name: s for s in stages}
         self.order = [s.name for s in stages]

@@ -22,7 +22,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from pipeline.cli import main
+from bkind.cli import main
 from pipeline.errors import BkindError
 
 SIZE = 32  # frames are SIZE x SIZE pixels
@@ -557,8 +557,7 @@ def test_frame_folder_is_read_in_the_order_of_the_numbers(tmp_path):
 
 def test_interrupted_run_leaves_no_temporaries_after_the_next_run(tmp_path):
     """Temporaries of a killed run (atomic writes, the segment spool) go with the next run."""
-    from pipeline.config import load_project
-    from pipeline.runner import Runner
+    from bkind.project import Runner, load_project
     from tests.conftest import write_project
     from tests.pipeline.toy_stages import COUNT, TOTAL
 

@@ -109,7 +109,7 @@ def main() -> int:
     parser.add_argument("--only", choices=list(DATASETS), help="only this video")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from pipeline.config import load_project
+    from bkind.project import load_project
 
     for name in [args.only] if args.only else list(DATASETS):
         folder = make(name, args.data)

@@ -11,11 +11,11 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
+from bkind.project import load_project
 from evaluation.synth import BOUTS, LABELS, SynthConfig, SynthConfigError, World, make_dataset
 from evaluation.synth.behaviour import ORDER, plan_schedule, shares
 from evaluation.synth.bodies import F
 from evaluation.synth.world import _segment_closest
-from pipeline.config import load_project
 from pipeline.masks import decode_label_map
 from pipeline.video import probe
 
@@ -288,7 +288,7 @@ def test_same_seed_same_bytes_different_seed_differs(tmp_path):
 
 
 def test_cli_writes_a_dataset(tmp_path):
-    from pipeline.cli import main
+    from bkind.cli import main
 
     out = tmp_path / "cli"
     rc = main(["-q", "synth", str(out), "--frames", "12", "--size", "96x64", "--agents", "3",
@@ -299,8 +299,8 @@ def test_cli_writes_a_dataset(tmp_path):
 
 
 def test_cli_rejects_bad_sizes_and_configs(tmp_path, capsys):
-    from pipeline.cli import main
-    from pipeline.cli.synth import parse_size
+    from bkind.cli import main
+    from bkind.commands.synth import parse_size
 
     assert parse_size("1024x570") == (1024, 570)
     with pytest.raises(argparse.ArgumentTypeError, match="WIDTHxHEIGHT"):

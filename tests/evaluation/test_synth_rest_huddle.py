@@ -108,7 +108,7 @@ def test_rest_and_huddle_errors_name_the_field():
 
 
 def test_cli_rest_and_huddle(tmp_path):
-    from pipeline.cli import main
+    from bkind.cli import main
 
     out = tmp_path / "cli"
     rc = main(["-q", "synth", str(out), "--frames", "60", "--size", "96x96", "--format", "png",

@@ -4,7 +4,8 @@ from typing import Literal
 import pytest
 import yaml
 
-from pipeline.config import ProjectError, config_from_dict, load_project
+from bkind.project import load_project
+from pipeline.config import ProjectError, config_from_dict
 from pipeline.video import Clip
 from tests.conftest import write_project
 from tests.pipeline.toy_stages import TOY_STAGES

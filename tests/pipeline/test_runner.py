@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.config import load_project
-from pipeline.runner import RunError, Runner, parse_shard, shard_videos
+from bkind.project import Runner, load_project
+from pipeline.runner import RunError, parse_shard, shard_videos
 from pipeline.store import read_table
 from tests.conftest import write_project
 from tests.pipeline.toy_stages import SLOW, TOY_STAGES
@@ -325,7 +325,7 @@ def test_verify_finds_bytes_changed_in_place_with_the_mtime_restored(toy_project
 
 
 def test_status_and_run_pass_verify_to_the_runner(toy_project, monkeypatch):
-    from pipeline.cli import main
+    from bkind.cli import main
 
     seen = []
     monkeypatch.setattr(Runner, "status_table", lambda self: seen.append(self.verify) or [])

@@ -14,10 +14,9 @@ import pytest
 import torch
 import yaml
 
+from bkind.project import Runner, load_project
 from classifiers.conv1d import Conv1DClassifier
 from evaluation.metrics import average_precision
-from pipeline.config import load_project
-from pipeline.runner import Runner
 from pipeline.stage import Artifact, Stage
 from pipeline.store import read_table
 from stages.classify import STAGE as CLASSIFY

@@ -12,7 +12,8 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from pipeline.config import load_project, stage_config
+from bkind.project import load_project
+from pipeline.config import stage_config
 from pipeline.masks import MASKS_SCHEMA, encode_label_map
 from pipeline.stage import Artifact, Stage, StageContext
 from pipeline.store import ArtifactError, conform, read_table, write_table

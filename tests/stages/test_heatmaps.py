@@ -243,9 +243,8 @@ def pipeline_run(tmp_path_factory):
     """A tiny synthetic video through the real segment, discover, heatmaps and features stages."""
     import yaml
 
+    from bkind.project import Runner, load_project
     from evaluation.synth import SynthConfig, make_dataset
-    from pipeline.config import load_project
-    from pipeline.runner import Runner
     from stages.discover import STAGE as DISCOVER
     from stages.features import STAGE as FEATURES
     from stages.heatmaps import STAGE as HEATMAPS
@@ -270,7 +269,7 @@ def pipeline_run(tmp_path_factory):
 def test_heatmaps_stage_end_to_end(pipeline_run):
     import pyarrow.parquet as pq
 
-    from pipeline.runner import Runner
+    from bkind.project import Runner
     from pipeline.store import read_table
     from stages.segment import ABSENT
 
@@ -325,9 +324,8 @@ def test_a_frame_range_runs_through_segment_discover_and_heatmaps(tmp_path):
     """A video that is a frame range of its file (crop mode, the default recipe)."""
     import yaml
 
+    from bkind.project import Runner, load_project
     from evaluation.synth import SynthConfig, make_dataset
-    from pipeline.config import load_project
-    from pipeline.runner import Runner
     from stages.discover import STAGE as DISCOVER
     from stages.heatmaps import STAGE as HEATMAPS
     from stages.segment import STAGE as SEGMENT

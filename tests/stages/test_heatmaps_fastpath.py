@@ -81,9 +81,8 @@ def trained(tmp_path_factory):
     """A tiny synthetic project with segment and discover run."""
     import yaml
 
+    from bkind.project import Runner, load_project
     from evaluation.synth import SynthConfig, make_dataset
-    from pipeline.config import load_project
-    from pipeline.runner import Runner
 
     root = tmp_path_factory.mktemp("hmfast")
     path = make_dataset(root, SynthConfig(frames=22, videos=2, width=80, height=64, seed=7))

@@ -16,10 +16,10 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
+from bkind.project import Runner, load_project
 from evaluation.identity import mask_metrics
-from pipeline.config import ProjectError, load_project
+from pipeline.config import ProjectError
 from pipeline.masks import masks_table, read_masks
-from pipeline.runner import Runner
 from pipeline.video import VideoError
 from stages.segment import ABSENT, MERGED, STAGE, TRACKS_SCHEMA, SegmentConfig
 from stages.segment.background import SegmentError

@@ -117,7 +117,7 @@ def test_a_blob_of_two_animals_is_split_and_slots_follow_raster_order():
 
 
 def test_framewise_is_refused_for_imported_masks(tmp_path):
-    from pipeline.config import load_project
+    from bkind.project import load_project
 
     videos = {"v": tmp_path / "frames"}
     write_frames(tmp_path / "frames", orbit_world(4)[0])

@@ -11,10 +11,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from bkind.project import Runner, load_project
 from evaluation.identity import mask_metrics
-from pipeline.config import load_project
 from pipeline.masks import masks_table
-from pipeline.runner import Runner
 from stages.segment import ABSENT, QUALITY_SCHEMA, TRACKS_SCHEMA
 from stages.segment.quality import ContactSheet, quality_table, quality_warning
 from tests.stages.test_segment import H, W, ellipse_world, run_segment, write_frames, write_project

@@ -10,10 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bkind.project import Runner, load_project
 from evaluation.identity import mask_metrics
-from pipeline.config import load_project
 from pipeline.masks import read_masks
-from pipeline.runner import Runner
 
 
 @pytest.mark.parametrize("rest", [("start", "middle"), ("middle", "end")])

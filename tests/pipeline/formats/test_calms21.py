@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from pipeline.cli import main
+from bkind.cli import main
 from pipeline.formats import FormatError
 from pipeline.formats.calms21 import KEYPOINT_NAMES, PAPER_STAGES, import_calms21, read_calms21
 from tests.pipeline.formats.conftest import (
@@ -105,7 +105,7 @@ def test_import_calms21_project(calms, tmp_path):
 
 
 def test_import_validates_with_load_project(calms, tmp_path):
-    from pipeline.config import load_project
+    from bkind.project import load_project
     from stages.discover import STAGE as DISCOVER
     from stages.segment import STAGE as SEGMENT
 

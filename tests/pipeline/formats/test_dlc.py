@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from pipeline.cli import main
+from bkind.cli import main
 from pipeline.formats import FormatError, Pose
 from pipeline.formats.dlc import pose_to_frame, read_dlc, write_dlc
 

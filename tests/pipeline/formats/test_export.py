@@ -12,14 +12,13 @@ import pyarrow as pa
 import pytest
 import yaml
 
-from pipeline.cli import main
-from pipeline.cli.export import export_video
-from pipeline.config import load_project
+from bkind.cli import main
+from bkind.commands.export import export_video
+from bkind.project import Runner, load_project
 from pipeline.formats import pose_from_table
 from pipeline.formats.dlc import write_dlc
 from pipeline.formats.overlay_video import PALETTE, write_overlay
 from pipeline.formats.sleap import write_analysis_h5
-from pipeline.runner import Runner
 from pipeline.stage import Artifact, Stage
 from pipeline.store import read_table
 from stages.heatmaps import HEATMAPS_SCHEMA

@@ -8,7 +8,7 @@ import pytest
 import scipy.io
 import yaml
 
-from pipeline.cli import main
+from bkind.cli import main
 from pipeline.formats import FormatError
 from pipeline.formats.flyvsfly import PAPER_STAGES, import_flyvsfly, read_actions, read_track
 from tests.pipeline.formats.conftest import (
@@ -107,7 +107,7 @@ def test_import_flyvsfly_project(tmp_path):
     assert ids["train_Aggression_movie1_movie1"]["split"] == "train"
     assert ids["validation_m3_m3"]["split"] == "train"
     assert "labels" not in ids["validation_m3_m3"]
-    from pipeline.config import load_project
+    from bkind.project import load_project
     from stages.classify import STAGE as CLASSIFY
     from stages.discover import STAGE as DISCOVER
 

@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from pipeline.cli import main
+from bkind.cli import main
 from pipeline.formats import FormatError, Pose
 from pipeline.formats.sleap import (
     import_sleap,
@@ -146,7 +146,7 @@ def test_import_sleap_project(tmp_path, mp4):
 
 
 def test_import_sleap_with_a_test_fraction_cuts_frame_ranges(tmp_path, mp4):
-    from pipeline.config import load_project
+    from bkind.project import load_project
     from pipeline.video import iter_frames, probe
 
     n = probe(mp4).n_frames

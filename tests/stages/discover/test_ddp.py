@@ -252,9 +252,8 @@ def segmented(tmp_path_factory):
     video the 2-process run drifted from the 1-process run by 5.5% in the separation term by
     step 6: a separate question from the rank split that this test checks.
     """
+    from bkind.project import Runner, load_project
     from evaluation.synth import SynthConfig, make_dataset
-    from pipeline.config import load_project
-    from pipeline.runner import Runner
 
     root = tmp_path_factory.mktemp("ddp")
     path = make_dataset(root, SynthConfig(frames=24, videos=2, width=64, height=64, seed=3))
@@ -267,8 +266,7 @@ def segmented(tmp_path_factory):
 
 
 def test_two_processes_write_one_model_and_match_one_process(segmented):
-    from pipeline.config import load_project
-    from pipeline.runner import Runner
+    from bkind.project import Runner, load_project
     from stages.discover.inference import load_model
 
     project = load_project(segmented)
@@ -278,7 +276,7 @@ def test_two_processes_write_one_model_and_match_one_process(segmented):
     ref_history = pd.read_parquet(out / "history.parquet")
     ref_model, _ = load_model(out / "model.pt")
 
-    launch(["-m", "pipeline", "run", str(segmented), "--stage", "discover", "--force"])
+    launch(["-m", "bkind", "run", str(segmented), "--stage", "discover", "--force"])
 
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["info"]["processes"] == 2 and manifest["info"]["batch_per_process"] == 2

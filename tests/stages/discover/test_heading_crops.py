@@ -174,10 +174,9 @@ def test_segment_discover_heatmaps_with_heading_crops(tmp_path):
     import pandas as pd
     import yaml
 
+    from bkind.project import Runner, load_project
     from evaluation.synth import SynthConfig, make_dataset
-    from pipeline.config import load_project
     from pipeline.masks import read_masks
-    from pipeline.runner import Runner
     from stages.discover import STAGE as DISCOVER
     from stages.discover.inference import load_model
     from stages.heatmaps import STAGE as HEATMAPS

@@ -10,9 +10,8 @@ import pytest
 import torch
 import yaml
 
-from pipeline.config import load_project
+from bkind.project import Runner, load_project
 from pipeline.masks import MASKS_SCHEMA
-from pipeline.runner import Runner
 from pipeline.stage import Artifact, Stage
 from stages.discover import STAGE as DISCOVER
 from stages.discover.inference import load_model

@@ -25,8 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline.config import load_project
-    from pipeline.runner import Runner
+    from bkind.project import Runner, load_project
 
     project = load_project(args.project)
     runner = Runner(project, verify=args.verify)

@@ -15,9 +15,8 @@ import pandas as pd
 import pytest
 import yaml
 
-from pipeline.cli.submit import render_script
-from pipeline.config import load_project
-from pipeline.runner import Runner
+from bkind.commands.submit import render_script
+from bkind.project import Runner, load_project
 
 N_VIDEOS, SHARDS = 3, 3
 
@@ -51,7 +50,7 @@ def test_array_tasks_run_locally_equal_a_plain_run(two_projects, tmp_path):
     script = tmp_path / "segment.sbatch"
     script.write_text(render_script(array.path, array.workdir, "segment", SHARDS))
     assert (
-        f'-m pipeline run {array.path} --stage segment --shard "${{SLURM_ARRAY_TASK_ID}}/{SHARDS}"'
+        f'-m bkind run {array.path} --stage segment --shard "${{SLURM_ARRAY_TASK_ID}}/{SHARDS}"'
         in (script.read_text())
     )
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -91,7 +90,7 @@ def test_array_tasks_run_locally_equal_a_plain_run(two_projects, tmp_path):
         assert hashes[0] == hashes[1] and len(hashes[0]) >= 2
 
     res = subprocess.run(
-        [sys.executable, "-m", "pipeline", "status", str(array.path)],
+        [sys.executable, "-m", "bkind", "status", str(array.path)],
         capture_output=True,
         text=True,
         check=True,

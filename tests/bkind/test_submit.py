@@ -2,9 +2,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from pipeline.cli.submit import render_script
-from pipeline.config import load_project
-from pipeline.runner import Runner
+from bkind.commands.submit import render_script
+from bkind.project import Runner, load_project
 from tests.conftest import write_project
 from tests.pipeline.toy_stages import TOY_STAGES
 

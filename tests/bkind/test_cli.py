@@ -2,13 +2,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-from pipeline.cli import build_parser, main
+from bkind.cli import build_parser, main
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 def test_help_lists_commands_without_heavy_imports():
-    code = "import sys; from pipeline.cli import build_parser; build_parser(); print('torch' in sys.modules)"
+    code = "import sys; from bkind.cli import build_parser; build_parser(); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
     names = build_parser()._subparsers._group_actions[0].choices
@@ -35,7 +35,7 @@ def test_log_options_are_accepted_after_the_command_too(toy_project, capsys):
 def test_status_into_a_closed_pipe_ends_quietly(toy_project):
     """``bkind status P.yaml | head -1``: the reader goes away before bkind writes."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "pipeline", "status", str(toy_project)],
+        [sys.executable, "-m", "bkind", "status", str(toy_project)],
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -60,8 +60,8 @@ def test_every_command_reports_errors_in_one_format(tmp_path, capsys):
 
 def test_a_bug_shows_its_traceback_and_exit_code_70(toy_project, capsys, monkeypatch):
     """A ValueError from deep inside is a bug, not bad input: it is not shown as one."""
+    from bkind.project import Runner
     from pipeline.errors import EXIT_BUG, BkindError
-    from pipeline.runner import Runner
 
     def broken(self):
         raise ValueError("an internal invariant broke")
@@ -116,7 +116,7 @@ def test_a_missing_gpu_and_bad_torchrun_variables_are_user_errors(toy_project, m
     import pytest
     import torch
 
-    from pipeline.config import load_project
+    from bkind.project import load_project
     from pipeline.distributed import dist_info
     from pipeline.errors import BkindError
     from pipeline.stage import StageContext

@@ -77,8 +77,7 @@ def render_script(
         lines.append(f"#SBATCH --gpus-per-task={gpus_per_task}")
     python = python or sys.executable
     cmd = " ".join(
-        shlex.quote(x)
-        for x in [python, "-m", "pipeline", "run", str(project_path), "--stage", stage]
+        shlex.quote(x) for x in [python, "-m", "bkind", "run", str(project_path), "--stage", stage]
     )
     lines += [
         "set -euo pipefail",
@@ -90,8 +89,8 @@ def render_script(
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline.config import load_project
-    from pipeline.runner import RunError, Runner
+    from bkind.project import Runner, load_project
+    from pipeline.runner import RunError
     from pipeline.store import atomic_write_bytes
 
     project = load_project(args.project)

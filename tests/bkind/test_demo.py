@@ -1,9 +1,8 @@
 """The whole pipeline end to end, through the demo's code path, at a tiny size."""
 
+from bkind.commands.demo import VARIANTS, run_demo
+from bkind.project import Runner, load_project
 from evaluation.metrics import headline
-from pipeline.cli.demo import VARIANTS, run_demo
-from pipeline.config import load_project
-from pipeline.runner import Runner
 
 TINY_SYNTH = dict(agents=2, frames=90, videos=2, width=64, height=64, seed=3)
 TINY_STAGES = {

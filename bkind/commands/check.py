@@ -17,7 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline.config import load_project
+    from bkind.project import load_project
     from pipeline.inputs import check_inputs
 
     project = load_project(args.project)

@@ -14,14 +14,14 @@ import sys
 import traceback
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("pipeline.cli.demo", "run every stage on an embedded synthetic dataset"),
-    "synth": ("pipeline.cli.synth", "write a synthetic multi-animal dataset with ground truth"),
-    "run": ("pipeline.cli.run", "run the stale stages of a project"),
-    "status": ("pipeline.cli.status", "show which stage x video artifacts are fresh"),
-    "check": ("pipeline.cli.check", "check a project's files and inputs without running"),
-    "export": ("pipeline.cli.export", "export discovered keypoints (DeepLabCut, SLEAP, video)"),
-    "import": ("pipeline.cli.import_", "import CalMS21, Fly vs. Fly, SLEAP or DeepLabCut data"),
-    "submit": ("pipeline.cli.submit", "write (and submit) a SLURM array job for a stage"),
+    "demo": ("bkind.commands.demo", "run every stage on an embedded synthetic dataset"),
+    "synth": ("bkind.commands.synth", "write a synthetic multi-animal dataset with ground truth"),
+    "run": ("bkind.commands.run", "run the stale stages of a project"),
+    "status": ("bkind.commands.status", "show which stage x video artifacts are fresh"),
+    "check": ("bkind.commands.check", "check a project's files and inputs without running"),
+    "export": ("bkind.commands.export", "export discovered keypoints (DeepLabCut, SLEAP, video)"),
+    "import": ("bkind.commands.import_", "import CalMS21, Fly vs. Fly, SLEAP or DeepLabCut data"),
+    "submit": ("bkind.commands.submit", "write (and submit) a SLURM array job for a stage"),
 }
 
 

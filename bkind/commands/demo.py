@@ -112,10 +112,9 @@ def run_demo(
     -------
     The report's path and, per variant, its ``metrics.parquet`` as a DataFrame.
     """
+    from bkind.project import Runner, load_project
     from evaluation.report import ReportData, write_report
     from evaluation.synth import SynthConfig, make_dataset
-    from pipeline.config import load_project
-    from pipeline.runner import Runner
     from pipeline.store import read_table
 
     t0 = time.perf_counter()

@@ -63,8 +63,9 @@ def export_video(project, video, fmt: str, out_dir: Path, stages=None) -> Path:
         Stage declarations (default: the product's): ``heatmaps`` locates the table, ``segment``
         the tracks that give the body length of the likelihood.
     """
+    from bkind.project import Runner
     from pipeline.formats import Pose, export_likelihood, pose_from_table
-    from pipeline.runner import RunError, Runner
+    from pipeline.runner import RunError
     from pipeline.store import read_table
 
     runner = Runner(project, stages)
@@ -134,7 +135,7 @@ def body_length(runner, video) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline.config import load_project
+    from bkind.project import load_project
 
     project = load_project(args.project)
     videos = [project.video(args.video)] if args.video else list(project.videos)

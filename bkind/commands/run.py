@@ -27,8 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline.config import load_project
-    from pipeline.runner import Runner, parse_shard
+    from bkind.project import Runner, load_project
+    from pipeline.runner import parse_shard
 
     project = load_project(args.project)
     runner = Runner(project, verify=args.verify)

@@ -86,7 +86,7 @@ def _check_options(args: argparse.Namespace) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline.config import load_project
+    from bkind.project import load_project
     from pipeline.errors import UsageError
 
     problem = _check_options(args)
