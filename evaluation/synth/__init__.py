@@ -8,6 +8,14 @@ Modules: :mod:`~evaluation.synth.config` (settings), :mod:`~evaluation.synth.beh
 :mod:`~evaluation.synth.world` (motion and rendering, streaming), :mod:`~evaluation.synth.render`
 (arena, lighting, noise), :mod:`~evaluation.synth.dataset` (files on disk),
 :mod:`~evaluation.synth.sheet` (contact sheet).
+
+Why it lives in :mod:`evaluation`: it is a data source whose whole point is the answer key
+(exact keypoints, masks, identities and behaviour labels for every frame), and the tool is
+judged against it: the demo, the benchmarks and the tests score every stage on it. It depends
+only on the framework's file contracts (:mod:`pipeline`), never on a stage or on the scoring
+code, so any stage can be tested on it and it cannot drift with what it tests. It is not a
+stage (nothing in a user's project is computed by it), and a top-level ``synth`` package would
+add a generic import name beside the four the design keeps.
 """
 
 from evaluation.synth.behaviour import BEHAVIOURS, BOUTS, LABELS, OTHER
