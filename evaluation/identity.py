@@ -51,6 +51,11 @@ class MaskMetrics:
         CLEAR-MOT identity switches, summed over ground-truth ids.
     frames
         Number of frames compared.
+    present
+        Ground-truth id -> number of compared frames in which the id is present.
+    found
+        Ground-truth id -> share of the frames where the id is present in which its slot
+        (``mapping``) overlaps it with IoU >= the threshold (0 for an id without a slot).
     """
 
     mapping: dict[int, int]
@@ -62,6 +67,8 @@ class MaskMetrics:
     id_switches: int
     frames: int
     per_frame_iou: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 0, 0)))
+    present: dict[int, int] = field(default_factory=dict)
+    found: dict[int, float] = field(default_factory=dict)
 
     @property
     def mean_iou(self) -> float:
@@ -141,6 +148,8 @@ def mask_metrics(
     rows, cols = linear_sum_assignment(-total)
     mapping = {int(r) + 1: int(c) + 1 for r, c in zip(rows, cols, strict=True) if total[r, c] > 0}
     mean_iou = {}
+    n_present: dict[int, int] = {}
+    found: dict[int, float] = {}
     for g in range(n_gt):
         present = gpres[:, g]
         if not present.any():
@@ -148,6 +157,8 @@ def mask_metrics(
         slot = mapping.get(g + 1)
         vals = iou[present, g, slot - 1] if slot else np.zeros(int(present.sum()))
         mean_iou[g + 1] = float(vals.mean())
+        n_present[g + 1] = int(present.sum())
+        found[g + 1] = float((vals >= iou_threshold).mean())
     # IDF1 over binary matches (IoU >= threshold), with its own optimal global mapping.
     match = iou >= iou_threshold
     idtp_matrix = match.sum(axis=0)
@@ -167,6 +178,8 @@ def mask_metrics(
         id_switches=id_switches(iou, iou_threshold),
         frames=len(iou),
         per_frame_iou=iou,
+        present=n_present,
+        found=found,
     )
 
 
@@ -300,3 +313,35 @@ def keypoints_gt_points(keypoints: pd.DataFrame, keypoint: str | None = None) ->
         kp = kp[kp["keypoint"].astype(str) == keypoint]
     out = kp.groupby(["frame", "agent"], as_index=False)[["x", "y"]].mean()
     return out.rename(columns={"agent": "track"})
+
+
+def pooled_mask_metrics(results: Iterable[MaskMetrics]) -> dict[str, float]:
+    """Figures of several videos' :class:`MaskMetrics` taken together.
+
+    Parameters
+    ----------
+    results
+        One :func:`mask_metrics` result per video (each with its own slot mapping).
+
+    Returns
+    -------
+    dict
+        ``mask_IoU`` (mean IoU over every frame and ground-truth id present, so each
+        video weighs by its frames), ``IDF1`` (from the summed identity counts),
+        ``ID_switches`` (summed), ``found`` (share of present (frame, id) pairs matched by
+        the id's slot) and ``frames`` (summed); NaN figures without any frame.
+    """
+    results = list(results)
+    present = sum(n for r in results for n in r.present.values())
+    iou = sum(r.iou[g] * n for r in results for g, n in r.present.items())
+    found = sum(r.found[g] * n for r in results for g, n in r.present.items())
+    idtp = sum(r.idtp for r in results)
+    denom = 2 * idtp + sum(r.idfp + r.idfn for r in results)
+    nan = float("nan")
+    return {
+        "mask_IoU": iou / present if present else nan,
+        "IDF1": 2 * idtp / denom if denom else nan,
+        "ID_switches": float(sum(r.id_switches for r in results)) if results else nan,
+        "found": found / present if present else nan,
+        "frames": float(sum(r.frames for r in results)),
+    }
