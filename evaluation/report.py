@@ -36,6 +36,30 @@ class Ethogram:
 
 
 @dataclass
+class MaskQuality:
+    """What the segment stage says about one video's masks, for the report.
+
+    Attributes
+    ----------
+    video_id
+        The video.
+    checked
+        Whether the segment stage wrote a quality table for it.
+    warning
+        Its one-line quality warning (:func:`stages.segment.quality.quality_warning`);
+        ``None`` when nothing looked wrong (or nothing was checked).
+    sheet
+        The contact sheet (``segment/<video>.sheet.png``) as PNG bytes; ``None`` when the
+        segment method draws none (imported masks).
+    """
+
+    video_id: str
+    checked: bool = False
+    warning: str | None = None
+    sheet: bytes | None = None
+
+
+@dataclass
 class ReportData:
     """Everything the report shows.
 
@@ -71,6 +95,9 @@ class ReportData:
         Bout-level scores of ``figure_seed`` (:func:`evaluation.bouts.bout_scores`).
     decision
         How the hard predictions behind F1, bouts and ethograms were made, in words.
+    masks
+        The segment stage's quality warning and contact sheet of each test video, shown in
+        the "Masks and identities" section with the mask metric rows of ``metrics``.
     """
 
     title: str = "bkind-multi evaluation"
@@ -86,6 +113,7 @@ class ReportData:
     notes: Sequence[str] = ()
     bout_scores: pd.DataFrame | None = None
     decision: str = "the most probable behaviour (argmax)"
+    masks: Sequence[MaskQuality] = ()
 
 
 def _e(text: object) -> str:
@@ -334,6 +362,91 @@ def _regression_section(m: pd.DataFrame) -> str:
     return out
 
 
+def _mask_videos(m: pd.DataFrame) -> list[str]:
+    return [s.split("/", 1)[1] for s in dict.fromkeys(m["metric"]) if s.startswith("mask_IoU/")]
+
+
+def _masks_section(m: pd.DataFrame | None, quality: Sequence[MaskQuality]) -> tuple[str, dict]:
+    """The "Masks and identities" section and its figures (the contact sheets)."""
+    figures: dict[str, bytes] = {}
+    videos = [] if m is None else _mask_videos(m)
+    out = ["<h2>Masks and identities</h2>"]
+    if videos:
+        out.append(
+            "<p>The segment stage's masks against the ground-truth masks (masks_gt) of the "
+            "test videos. Each ground-truth animal is matched to one mask slot for the whole "
+            "video (the slot with the highest summed IoU); IoU is its mean over the frames "
+            "where the animal is present; <i>found</i> is the share of those frames in which "
+            "its slot overlaps it with IoU &ge; 0.5; IDF1 scores identity over the whole "
+            "video (a slot that follows the other animal for part of it loses); an ID switch "
+            "is a frame in which an animal is matched (IoU &ge; 0.5, frame by frame) to "
+            "another slot than at its previous match.</p>"
+            f"<p class='headline'>All test videos: mask IoU <b>{_fmt(_value(m, 'mask_IoU'))}</b>"
+            f", IDF1 <b>{_fmt(_value(m, 'IDF1'))}</b>, ID switches "
+            f"<b>{_fmt(_value(m, 'ID_switches'), 0)}</b>, found "
+            f"<b>{_fmt(_value(m, 'mask_found'))}</b> over "
+            f"{_fmt(_value(m, 'mask_frames'), 0)} frames</p>"
+        )
+        out.append(
+            _table(
+                ["video", "frames", "mask IoU", "IDF1", "ID switches"],
+                [
+                    [
+                        _e(v),
+                        _fmt(_value(m, f"mask_frames/{v}"), 0),
+                        _fmt(_value(m, f"mask_IoU/{v}")),
+                        _fmt(_value(m, f"IDF1/{v}")),
+                        _fmt(_value(m, f"ID_switches/{v}"), 0),
+                    ]
+                    for v in videos
+                ],
+            )
+        )
+        rows = []
+        for v in videos:
+            sel = m[m["metric"] == f"mask_IoU_agent/{v}"]
+            for agent in sel["behaviour"].dropna():
+                rows.append(
+                    [
+                        _e(v),
+                        _e(agent),
+                        _fmt(_value(m, f"mask_slot/{v}", agent), 0),
+                        _fmt(_value(m, f"mask_IoU_agent/{v}", agent)),
+                        _fmt(_value(m, f"mask_found/{v}", agent)),
+                    ]
+                )
+        out.append(
+            "<h3>Per ground-truth animal</h3>"
+            + _table(["video", "animal (masks_gt id)", "mask slot", "mask IoU", "found"], rows)
+        )
+    else:
+        out.append(
+            "<p>No test video has ground-truth masks (masks_gt): mask IoU and identities are "
+            "not scored. The segment stage's own checks follow.</p>"
+        )
+    for q in quality:
+        out.append(f"<h3>Segment stage checks: {_e(q.video_id)}</h3>")
+        if q.warning:
+            out.append(f"<p class='note'>{_e(q.warning)}</p>")
+        elif q.checked:
+            out.append("<p>The segment stage's quality checks found nothing wrong.</p>")
+        else:
+            out.append("<p>No quality table from the segment stage.</p>")
+        if q.sheet is not None:
+            figures[f"sheet_{q.video_id}"] = q.sheet
+            out.append(
+                "<figure>"
+                + _img(q.sheet, f"contact sheet of {q.video_id}")
+                + "<figcaption>Contact sheet (segment/"
+                + _e(q.video_id)
+                + ".sheet.png): evenly spaced frames and the worst ones, with each mask's "
+                "outline and slot</figcaption></figure>"
+            )
+        else:
+            out.append("<p>No contact sheet (the segment method drew none).</p>")
+    return "".join(out), figures
+
+
 def comparison_table(results: Mapping[str, pd.DataFrame]) -> str:
     """Result sets side by side: MAP, per-behaviour AP and %-MSE (HTML table)."""
     behaviours: list[str] = []
@@ -416,6 +529,10 @@ def render_report(data: ReportData) -> tuple[str, dict[str, bytes]]:
             "%-MSE = 100 &times; mean squared error in coordinates divided by the frame width "
             "and height.</p>" + _regression_section(m)
         )
+    if data.masks or (m is not None and _mask_videos(m)):
+        section, sheets = _masks_section(m, data.masks)
+        figures.update(sheets)
+        parts.append(section)
     if data.stills:
         figs = []
         for i, (caption, image) in enumerate(data.stills):
