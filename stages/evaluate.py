@@ -10,6 +10,12 @@ A global stage. What it scores depends on what the project provides:
   train videos' frames and scored on the test videos' frames:
   ``keypoints`` (the discovered keypoints of all agents), ``mask_centroid``,
   ``mask_ellipse`` and ``keypoints+centroid``;
+* **masks and identities** (test videos with ``masks_gt``, like the keypoints: the test split
+  only): the segment stage's masks against the ground-truth masks, per video and ground-truth
+  agent: mask IoU, IDF1, ID switches and the share of frames each agent is found
+  (:func:`evaluation.identity.mask_metrics`; the metric names are in :func:`_masks`); the
+  report shows them with the segment stage's quality warning and contact sheet of every test
+  video (also without ``masks_gt``);
 * the report also shows stills of the discovered keypoints on test frames and the discovery
   loss curve.
 
@@ -28,7 +34,9 @@ and ``bout_F1_macro``, with mean and std over seeds; :mod:`evaluation.bouts`) ar
 
 from __future__ import annotations
 
+import itertools
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -111,7 +119,9 @@ class EvaluateConfig:
 
 def _inputs(project: Project, video: VideoSpec) -> list[Path]:
     # The video is read for the stills and its frame size; the hash cache makes this cheap.
-    return [p for p in (video.path, video.labels, video.keypoints_gt) if p is not None]
+    # Ground-truth masks are scored on test videos only, so only theirs are read.
+    masks_gt = video.masks_gt if video.split == "test" else None
+    return [p for p in (video.path, video.labels, video.keypoints_gt, masks_gt) if p is not None]
 
 
 def _needs(config: EvaluateConfig, project: Project) -> tuple[str, ...]:
@@ -141,13 +151,17 @@ STAGE = Stage(
         "stages.evaluate",
         "classifiers.validation",
         "evaluation.bouts",
+        "evaluation.identity",
         "evaluation.metrics",
         "evaluation.regression",
         "evaluation.report",
+        "stages.segment.quality",
     ),
     inputs=_inputs,
     needs=_needs,
-    description="MAP / F1 of the classifier, keypoint-regression %-MSE, HTML report",
+    description=(
+        "MAP / F1 of the classifier, keypoint-regression %-MSE, mask IoU / IDF1, HTML report"
+    ),
 )
 
 AGENT_COLORS = ((230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180))
@@ -519,6 +533,209 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
     return rows
 
 
+def _report_videos(videos: list[VideoSpec]) -> list[VideoSpec]:
+    """The videos the report shows frames of: the test videos (all videos when none is)."""
+    return [v for v in videos if v.split == "test"] or list(videos)
+
+
+def _mask_pngs(path: Path, video_id: str | None = None) -> Iterator[tuple[int, bytes]]:
+    """``(frame, PNG bytes)`` of a masks file in frame order, a batch of rows at a time.
+
+    With ``video_id``, only that video's rows are kept when the file has a ``video_id``
+    column (a ``masks_gt`` file may hold several videos). Rows out of frame order are sorted
+    first, which holds their compressed PNGs (not decoded label maps) in memory; the segment
+    stage and ``bkind synth`` write them in order.
+    """
+    import numpy as np
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    file = pq.ParquetFile(path)
+    keys = ["frame"]
+    if video_id is not None and "video_id" in file.schema_arrow.names:
+        keys = ["video_id", "frame"]
+
+    def rows():
+        for batch in file.iter_batches(columns=[*keys, "labels_png"], batch_size=64):
+            if "video_id" in keys:
+                ids = pc.cast(batch.column("video_id"), pa.string())
+                batch = batch.filter(pc.equal(ids, video_id))
+            yield from zip(
+                batch.column("frame").to_pylist(),
+                batch.column("labels_png").to_pylist(),
+                strict=True,
+            )
+
+    table = pq.read_table(path, columns=keys)
+    frames = table.column("frame").to_numpy()
+    if "video_id" in keys:
+        ids = pc.cast(table.column("video_id"), pa.string()).to_numpy(zero_copy_only=False)
+        frames = frames[ids == video_id]
+    if np.any(np.diff(frames) <= 0):
+        logger.info("%s: mask rows of %s are not in frame order: sorting", path, video_id)
+        yield from sorted(rows(), key=lambda r: r[0])
+    else:
+        yield from rows()
+
+
+def _paired_masks(gt, pred, seen: dict) -> Iterator[tuple[int, object, object]]:
+    """``(frame, gt_map, pred_map)`` for the frames both PNG streams have, in frame order.
+
+    Only those frames are decoded. ``seen`` counts the pairs (``paired``) and collects the
+    ground-truth frames without a predicted frame (``unmatched``), the last predicted frame
+    read (``last``) and the largest ground-truth label (``max_label``).
+    """
+    from pipeline.masks import decode_label_map
+
+    cur = next(pred, None)
+    for f, g in gt:
+        while cur is not None and cur[0] < f:
+            seen["last"] = cur[0]
+            cur = next(pred, None)
+        if cur is None or cur[0] != f:
+            seen["unmatched"].append(int(f))
+            continue
+        seen["last"] = cur[0]
+        g = decode_label_map(g)
+        seen["max_label"] = max(seen["max_label"], int(g.max(initial=0)))
+        seen["paired"] += 1
+        yield int(f), g, decode_label_map(cur[1])
+    for f, _ in itertools.chain([cur] if cur is not None else [], pred):
+        seen["last"] = f
+
+
+def _masks(ctx, notes: list[str]) -> list[tuple]:
+    """Metric rows of the segment masks against the test videos' ground-truth masks.
+
+    Each test video with ``masks_gt`` is scored on the frames its ground truth has
+    (:func:`evaluation.identity.mask_metrics`, IoU threshold 0.5): per video ``mask_IoU/<video>``,
+    ``IDF1/<video>``, ``ID_switches/<video>``, ``mask_frames/<video>``, and per ground-truth
+    agent (in the ``behaviour`` column) ``mask_IoU_agent/<video>``, ``mask_found/<video>``
+    (share of its frames its slot overlaps it with IoU >= 0.5) and ``mask_slot/<video>`` (the
+    slot matched to it); over all of them ``mask_IoU``, ``IDF1``, ``ID_switches``,
+    ``mask_found`` and ``mask_frames`` (:func:`evaluation.identity.pooled_mask_metrics`).
+    Both sides are streamed, one frame at a time.
+    """
+    from evaluation.identity import mask_metrics, pooled_mask_metrics
+
+    test = [v for v in ctx.videos if v.split == "test"]
+    gt_videos = [v for v in test if v.masks_gt is not None]
+    if not gt_videos:
+        if any(v.masks_gt is not None for v in ctx.videos):
+            notes.append("only train videos have ground-truth masks (masks_gt): masks not scored")
+        return []
+    n = ctx.project.agents
+    rows: list[tuple] = []
+    results = []
+    for v in gt_videos:
+        pred_path = ctx.upstream_path("segment", "masks", v.id)
+        seen: dict = {"paired": 0, "unmatched": [], "last": -1, "max_label": 0}
+        pairs_gt, pairs_pred = itertools.tee(
+            _paired_masks(_mask_pngs(v.masks_gt, v.id), _mask_pngs(pred_path), seen)
+        )
+        try:
+            m = mask_metrics(
+                ((f, p) for f, _, p in pairs_pred), ((f, g) for f, g, _ in pairs_gt), n, n
+            )
+        except ValueError as err:
+            if seen["paired"]:
+                raise BkindError(f"{v.masks_gt} against {pred_path}: {err}") from None
+            m = None
+        lost = seen["unmatched"]
+        if lost:
+            where = (
+                f"lie beyond its last frame {seen['last']}"
+                if min(lost) > seen["last"]
+                else f"have no frame in {pred_path}"
+            )
+            notes.append(
+                f"{v.masks_gt}: {len(lost)} ground-truth frame(s) of video {v.id!r} "
+                f"({min(lost)}..{max(lost)}) {where}: not scored"
+            )
+        if m is None:
+            notes.append(f"{v.masks_gt}: no frame of video {v.id!r} to score its masks on")
+            continue
+        if seen["max_label"] > n:
+            notes.append(
+                f"{v.masks_gt}: video {v.id!r} has ground-truth ids up to {seen['max_label']}, "
+                f"more than the project's {n} agents: ids above {n} are not scored"
+            )
+        results.append(m)
+        rows += [
+            ("test", f"mask_IoU/{v.id}", None, None, m.mean_iou),
+            ("test", f"IDF1/{v.id}", None, None, m.idf1),
+            ("test", f"ID_switches/{v.id}", None, None, float(m.id_switches)),
+            ("test", f"mask_frames/{v.id}", None, None, float(m.frames)),
+        ]
+        for g in sorted(m.iou):
+            slot = float(m.mapping.get(g, float("nan")))
+            rows += [
+                ("test", f"mask_IoU_agent/{v.id}", str(g), None, m.iou[g]),
+                ("test", f"mask_found/{v.id}", str(g), None, m.found[g]),
+                ("test", f"mask_slot/{v.id}", str(g), None, slot),
+            ]
+        logger.info(
+            "evaluate: masks of %s: IoU %.3f, IDF1 %.3f, %d ID switches over %d frames",
+            v.id,
+            m.mean_iou,
+            m.idf1,
+            m.id_switches,
+            m.frames,
+        )
+    if results:
+        pooled = pooled_mask_metrics(results)
+        rows += [
+            ("test", name, None, None, pooled[key])
+            for name, key in (
+                ("mask_IoU", "mask_IoU"),
+                ("IDF1", "IDF1"),
+                ("ID_switches", "ID_switches"),
+                ("mask_found", "found"),
+                ("mask_frames", "frames"),
+            )
+        ]
+    return rows
+
+
+def mask_quality(workdir: Path, videos: list[VideoSpec]) -> list:
+    """The segment stage's quality warning and contact sheet of each video the report shows.
+
+    Parameters
+    ----------
+    workdir
+        The project's work directory (the segment stage's outputs are in ``segment/``).
+    videos
+        The project's videos; the test videos are shown (all of them when none is a test
+        video).
+
+    Returns
+    -------
+    list of evaluation.report.MaskQuality
+        One per shown video; a missing quality table or contact sheet (imported masks draw
+        none) is ``None`` there.
+    """
+    from evaluation.report import MaskQuality
+    from pipeline.store import TableSpec, read_table
+    from stages.segment import QUALITY_SCHEMA
+    from stages.segment.quality import quality_warning
+
+    out = []
+    folder = Path(workdir) / "segment"
+    for v in _report_videos(videos):
+        table = folder / f"{v.id}.quality.parquet"
+        sheet = folder / f"{v.id}.sheet.png"
+        quality = read_table(table, TableSpec(QUALITY_SCHEMA)) if table.is_file() else None
+        out.append(
+            MaskQuality(
+                video_id=v.id,
+                checked=quality is not None,
+                warning=None if quality is None else quality_warning(v.id, quality),
+                sheet=sheet.read_bytes() if sheet.is_file() else None,
+            )
+        )
+    return out
+
+
 def _stills(ctx, n: int) -> list[tuple[str, object]]:
     """Up to ``n`` test frames (spread over the test videos) with the keypoints drawn."""
     import cv2
@@ -597,7 +814,8 @@ def run(ctx) -> None:
         cls_rows, figures, bouts = [], {}, None
     _write_bouts(ctx, bouts)
     reg_rows = _regression(ctx, notes) if cfg.regression else []
-    parts = [df for df in (metrics_frame(cls_rows), metrics_frame(reg_rows)) if len(df)]
+    mask_rows = _masks(ctx, notes)
+    parts = [df for df in (metrics_frame(r) for r in (cls_rows, reg_rows, mask_rows)) if len(df)]
     metrics = metrics_frame(pd.concat(parts, ignore_index=True) if parts else [])
     ctx.write_table("metrics", metrics)
 
@@ -608,6 +826,7 @@ def run(ctx) -> None:
         stills=_stills(ctx, cfg.stills) if cfg.keypoints else [],
         history=history,
         notes=notes,
+        masks=mask_quality(ctx.project.workdir, ctx.videos),
         **figures,
     )
     for path in write_report(ctx.path("report"), data, figures_dir=ctx.out_dir / "figures"):
@@ -625,5 +844,6 @@ def run(ctx) -> None:
                 for m in metrics["metric"].unique()
                 if m.startswith(("pct_mse/", "pixel_error/"))
             },
+            **{m: headline(metrics, m) for m in ("mask_IoU", "IDF1", "ID_switches")},
         }
     )

@@ -116,18 +116,22 @@ def run_demo(
     from evaluation.report import ReportData, write_report
     from evaluation.synth import SynthConfig, make_dataset
     from pipeline.store import read_table
+    from stages.evaluate import mask_quality
 
     t0 = time.perf_counter()
     out = Path(out).resolve()
     log.info("demo: writing the synthetic dataset to %s", out / "data")
     data_yaml = make_dataset(out / "data", SynthConfig(**synth))
-    results = {}
+    results, masks = {}, None
     for name, change in variants.items():
         path = write_variant(data_yaml, out, name, _merge(stages, change))
         log.info("demo: running the %s project (%s)", name, path.name)
         project = load_project(path)
         Runner(project).run()
         results[name] = read_table(project.workdir / "evaluate" / "metrics.parquet").to_pandas()
+        if masks is None:
+            # Every variant segments alike: the first one's masks stand for all.
+            masks = mask_quality(project.workdir, list(project.videos))
     seconds = time.perf_counter() - t0
     report = out / "report.html"
     first = next(iter(results))
@@ -137,6 +141,7 @@ def run_demo(
             title="bkind-multi demo: two identical synthetic mice",
             metrics=results[first],
             comparison=results,
+            masks=masks or (),
             notes=[
                 f"Synthetic data: {synth}; stage settings: {stages}",
                 f"Wall time of this run: {seconds:.0f} s (cached stages are not re-run).",
