@@ -60,12 +60,15 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 from sklearn.linear_model import LinearRegression
 
 from pipeline.errors import BkindError
+from pipeline.masks import iter_masks
 
 logger = logging.getLogger(__name__)
 
@@ -161,10 +164,10 @@ class AgentMatch:
     slot_of
         GT agent name (as a string) -> mask slot.
     agreement
-        Share of the frames (with a GT agent and mask slots present) in which each GT agent's
-        nearest mask centroid is its matched slot.
+        Share of the votes (one per frame and GT agent that could vote, see
+        :func:`match_gt_agents`) that went to the agent's matched slot; NaN when no agent voted.
     frames
-        Frames that voted.
+        Frames with a ground-truth point.
     """
 
     slot_of: dict[str, int]
@@ -173,34 +176,63 @@ class AgentMatch:
 
 
 def match_gt_agents(
-    gt: pd.DataFrame, tracks: pd.DataFrame, agents: Sequence[int], *, source: str = "keypoints"
+    gt: pd.DataFrame,
+    tracks: pd.DataFrame | None,
+    agents: Sequence[int],
+    *,
+    masks: str | Path | pa.Table | None = None,
+    keypoint: str | None = None,
+    source: str = "keypoints",
 ) -> AgentMatch:
     """Match each ground-truth agent to the mask slot that follows it (one global assignment).
 
-    In every frame each GT agent votes for the slot whose mask centroid is nearest to the mean
-    of its visible points; the assignment maximising the votes (Hungarian) wins.
+    In every frame each GT agent's point (the mean of its visible points, or its ``keypoint``)
+    votes for one slot: the slot whose mask centroid is nearest (``tracks``), or the slot whose
+    mask contains the point (``masks``; a point on the background does not vote). The
+    assignment maximising the votes (Hungarian) wins.
 
     Parameters
     ----------
     gt
-        keypoints_gt rows of one video (``frame``, ``agent``, ``x``, ``y``, optional ``visible``).
+        keypoints_gt rows of one video (``frame``, ``agent``, ``x``, ``y``, optional ``visible``;
+        ``keypoint`` when ``keypoint`` is given). Only its frames vote: pass a subset of the
+        frames to match on those.
     tracks
-        Segment tracks of the same video (``frame``, ``agent``, ``cx``, ``cy``).
+        Segment tracks of the same video (``frame``, ``agent``, ``cx``, ``cy``); ``None`` when
+        ``masks`` is given.
     agents
         The mask slots.
+    masks
+        The video's masks (file or table, as :func:`pipeline.masks.iter_masks` reads them), to
+        vote by containment instead of by nearest centroid. The point is rounded to the nearest
+        pixel and clipped into the image.
+    keypoint
+        The body part that stands for the animal (e.g. ``"thorax"``); default the mean of all
+        its visible points.
     source
         Name used in error messages.
+
+    Returns
+    -------
+    AgentMatch
 
     Raises
     ------
     ValueError
-        When there are more GT agents than slots.
+        When there are more GT agents than slots, when both or neither of ``tracks`` and
+        ``masks`` are given, or when ``gt`` has no ``keypoint`` rows of that name.
     """
     from scipy.optimize import linear_sum_assignment
 
+    if (tracks is None) == (masks is None):
+        raise ValueError(f"{source}: give either the tracks or the masks to match agents to")
     pts = gt[np.isfinite(gt["x"]) & np.isfinite(gt["y"])]
     if "visible" in pts:
         pts = pts[pts["visible"].astype(bool)]
+    if keypoint is not None:
+        if not (gt["keypoint"].astype(str) == keypoint).any():
+            raise ValueError(f"{source}: no keypoint {keypoint!r} to match agents by")
+        pts = pts[pts["keypoint"].astype(str) == keypoint]
     names = sorted({str(a) for a in gt["agent"]})
     if len(names) > len(agents):
         raise ValueError(
@@ -213,10 +245,24 @@ def match_gt_agents(
         .mean()
         .unstack("agent")
     )
+    if masks is None:
+        votes = _centroid_votes(centre, names, tracks, agents)
+    else:
+        votes = _mask_votes(centre, names, masks, agents)
+    voted = votes.sum()
+    rows, cols = linear_sum_assignment(-votes)
+    slot_of = {names[r]: int(agents[c]) for r, c in zip(rows, cols, strict=True)}
+    agreement = float(votes[rows, cols].sum() / voted) if voted else math.nan
+    return AgentMatch(slot_of, agreement, int(len(centre)))
+
+
+def _centroid_votes(
+    centre: pd.DataFrame, names: list[str], tracks: pd.DataFrame, agents: Sequence[int]
+) -> np.ndarray:
+    """``(len(names), len(agents))`` votes: per frame, the slot of the nearest mask centroid."""
     slots = _track_table(tracks, centre.index.to_numpy(), agents, ("cx", "cy"), "tracks")
     slots = slots.reshape(len(centre), len(agents), 2)
     votes = np.zeros((len(names), len(agents)))
-    voted = 0
     for gi, name in enumerate(names):
         if ("x", name) not in centre:
             continue
@@ -225,11 +271,31 @@ def match_gt_agents(
         ok = np.isfinite(g).all(1) & np.isfinite(d).any(1)
         best = np.nanargmin(np.where(np.isfinite(d[ok]), d[ok], np.inf), axis=1)
         np.add.at(votes[gi], best, 1)
-        voted += int(ok.sum())
-    rows, cols = linear_sum_assignment(-votes)
-    slot_of = {names[r]: int(agents[c]) for r, c in zip(rows, cols, strict=True)}
-    agreement = float(votes[rows, cols].sum() / voted) if voted else math.nan
-    return AgentMatch(slot_of, agreement, int(len(centre)))
+    return votes
+
+
+def _mask_votes(
+    centre: pd.DataFrame, names: list[str], masks: str | Path | pa.Table, agents: Sequence[int]
+) -> np.ndarray:
+    """``(len(names), len(agents))`` votes: per frame, the slot whose mask contains the point."""
+    column = {int(a): i for i, a in enumerate(agents)}
+    x = centre["x"].reindex(columns=names).to_numpy(dtype=np.float64)
+    y = centre["y"].reindex(columns=names).to_numpy(dtype=np.float64)
+    row_of = {int(f): i for i, f in enumerate(centre.index)}
+    votes = np.zeros((len(names), len(agents)))
+    for frame, labels in iter_masks(masks):
+        i = row_of.get(frame)
+        if i is None:
+            continue
+        for gi in np.flatnonzero(np.isfinite(x[i]) & np.isfinite(y[i])):
+            # Clipped rather than dropped: a point just outside the image still shows which
+            # mask it belongs to at the border.
+            xi = int(np.clip(np.rint(x[i, gi]), 0, labels.shape[1] - 1))
+            yi = int(np.clip(np.rint(y[i, gi]), 0, labels.shape[0] - 1))
+            slot = int(labels[yi, xi])
+            if slot in column:
+                votes[gi, column[slot]] += 1
+    return votes
 
 
 def _track_table(tracks: pd.DataFrame, frames: np.ndarray, agents: Sequence[int], cols, source):

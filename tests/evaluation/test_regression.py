@@ -9,7 +9,9 @@ from evaluation.regression import (
     keypoint_regression,
     mask_centroid_inputs,
     mask_ellipse_inputs,
+    match_gt_agents,
 )
+from pipeline.masks import masks_table
 
 PARTS = ["nose", "tail", "nose", "tail"]  # 2 agents x 2 body parts
 
@@ -161,3 +163,68 @@ def test_mask_baselines():
     np.testing.assert_allclose(e2, e, atol=1e-12)
     with pytest.raises(ValueError, match="missing columns"):
         mask_ellipse_inputs(_tracks().drop(columns="angle"), np.array([0]), (1, 1), [1])
+
+
+def _two_squares(n):
+    """Label maps 20 x 40: slot 1 fills columns 0-9 (rows 5-14), slot 2 columns 30-39."""
+    lab = np.zeros((20, 40), np.uint8)
+    lab[5:15, 0:10] = 1
+    lab[5:15, 30:40] = 2
+    return masks_table("v", list(range(n)), [lab] * n)
+
+
+def _gt_points(rows):
+    return pd.DataFrame(rows, columns=["frame", "agent", "keypoint", "x", "y"])
+
+
+def test_match_gt_agents_on_masks_votes_by_containment_of_one_keypoint():
+    rows = []
+    for f in range(10):
+        # "a" is the animal of slot 2 and "b" of slot 1, except in frames 8 and 9 (a swap)
+        ax, bx = (5.0, 35.0) if f >= 8 else (35.0, 5.0)
+        rows += [(f, "a", "thorax", ax, 10.0), (f, "b", "thorax", bx, 10.0)]
+        # the heads lie in the other animal's mask: only the thorax must vote
+        rows += [(f, "a", "head", bx, 10.0), (f, "b", "head", ax, 10.0)]
+    rows[0] = (0, "a", "thorax", 20.0, 10.0)  # on the background: no vote
+    rows[4] = (1, "a", "thorax", 41.3, 10.2)  # just outside the image: clipped into slot 2
+    rows[8] = (2, "a", "thorax", np.nan, np.nan)  # missing: no vote
+    m = match_gt_agents(_gt_points(rows), None, [1, 2], masks=_two_squares(10), keypoint="thorax")
+    assert m.slot_of == {"a": 2, "b": 1}
+    # votes: a 6 for slot 2 (frames 1, 3-7) + 2 for slot 1; b 8 for slot 1 + 2 for slot 2
+    assert m.agreement == pytest.approx((6 + 8) / 18)
+    assert m.frames == 10
+    # only the frames passed vote: frames 8 and 9 alone follow the swapped order
+    late = _gt_points(rows).query("frame >= 8")
+    m = match_gt_agents(late, None, [1, 2], masks=_two_squares(10), keypoint="thorax")
+    assert m.slot_of == {"a": 1, "b": 2} and m.agreement == 1.0
+    # slots are looked up by number, in any order
+    m = match_gt_agents(_gt_points(rows), None, [2, 1], masks=_two_squares(10), keypoint="thorax")
+    assert m.slot_of == {"a": 2, "b": 1}
+
+
+def test_match_gt_agents_on_masks_without_any_vote_has_no_agreement():
+    rows = [(f, g, "thorax", 20.0, 10.0) for f in range(3) for g in ("a", "b")]
+    m = match_gt_agents(_gt_points(rows), None, [1, 2], masks=_two_squares(3), keypoint="thorax")
+    assert math.isnan(m.agreement)
+    assert sorted(m.slot_of) == ["a", "b"]
+
+
+def test_match_gt_agents_keypoint_stands_for_the_animal_in_the_centroid_vote():
+    tracks = pd.DataFrame({"frame": [0, 0], "agent": [1, 2], "cx": [0.0, 10.0], "cy": [0.0, 0.0]})
+    # the mean of a's points (3, 0) is nearest slot 1; its thorax (9, 0) is nearest slot 2
+    gt = _gt_points(
+        [(0, "a", "thorax", 9.0, 0.0), (0, "a", "head", 0.0, 0.0), (0, "a", "tail", 0.0, 0.0)]
+    )
+    assert match_gt_agents(gt, tracks, [1, 2]).slot_of == {"a": 1}
+    assert match_gt_agents(gt, tracks, [1, 2], keypoint="thorax").slot_of == {"a": 2}
+
+
+def test_match_gt_agents_refuses_ambiguous_or_unknown_requests():
+    gt = _gt_points([(0, "a", "thorax", 5.0, 10.0)])
+    tracks = pd.DataFrame({"frame": [0], "agent": [1], "cx": [5.0], "cy": [10.0]})
+    with pytest.raises(ValueError, match="either the tracks or the masks"):
+        match_gt_agents(gt, tracks, [1, 2], masks=_two_squares(1))
+    with pytest.raises(ValueError, match="either the tracks or the masks"):
+        match_gt_agents(gt, None, [1, 2])
+    with pytest.raises(ValueError, match="no keypoint 'abdomen'"):
+        match_gt_agents(gt, tracks, [1, 2], keypoint="abdomen", source="gt.parquet")
