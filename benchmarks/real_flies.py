@@ -21,11 +21,12 @@ train clip's frames and scored on the last 20% of the whole video:
   any learning: what the training must add to.
 
 Ground-truth identities are matched to mask slots per clip by the best global assignment of
-"the GT thorax lies on slot n's mask" counts. Besides %-MSE and pixel error (overall and per
-body part) the script measures whether each keypoint index stays on one body part over the
-test frames: the share of frames in which its nearest GT node is its modal node, and its
-spread (RMS distance from its mean) in the GT body frame (origin thorax, x axis towards the
-head). Overlays of test frames go to ``docs/real_flies_<video>_<variant>.png`` and the tables to
+"the GT thorax lies on slot n's mask" counts (:func:`evaluation.regression.match_gt_agents`).
+Besides %-MSE and pixel error (overall and per body part) the script measures whether each
+keypoint index stays on one body part over the test frames
+(:func:`evaluation.part_consistency.part_consistency`): the share of frames in which its
+nearest GT node is its modal node, and its spread (RMS distance from its mean) in the GT body
+frame (origin thorax, x axis towards the head). Overlays of test frames go to ``docs/real_flies_<video>_<variant>.png`` and the tables to
 ``benchmarks/results/real_flies.md``.
 
     nice -n 10 .venv/bin/python benchmarks/real_flies.py --steps 600 --threads 1
@@ -49,13 +50,14 @@ import pandas as pd
 import pyarrow.parquet as pq
 import torch
 import yaml
-from scipy.optimize import linear_sum_assignment
 from shared_data import flies  # benchmarks/ is on sys.path when run as a script
 
+from evaluation.part_consistency import part_consistency, point_array
 from evaluation.regression import (
     keypoint_regression,
     mask_centroid_inputs,
     mask_ellipse_inputs,
+    match_gt_agents,
 )
 from pipeline.config import load_project
 from pipeline.formats.sleap import read_sleap, select_tracks
@@ -71,6 +73,7 @@ VIDEOS = {
     "centered_pair": ("centered_pair_low_quality.mp4", "centered_pair_predictions.slp", 15.0),
     "fly_pair_3000": ("fly_pair_3000.mp4", "fly_pair_3000.analysis.h5", 25.0),
 }
+SLOTS = [1, 2]  # the mask slots of the two flies
 TRAIN_FRACTION = 0.8
 VAL_FIT = 0.75  # selection score: regression fitted on this share of the train frames
 
@@ -182,7 +185,6 @@ def prepare(name: str, root: Path) -> dict:
         "width": info.width,
         "height": info.height,
         "nodes": list(pose.keypoint_names),
-        "agents": [str(a) for a in pose.agent_names],
     }
 
 
@@ -257,40 +259,18 @@ def run_pipeline(project_path: Path, segment_cache: Path | None) -> tuple[object
 
 
 def gt_by_slot(
-    gt: pd.DataFrame, masks: Path, n: int, nodes: list[str], agents: list[str], first: int = 0
-):
+    gt: pd.DataFrame, masks: Path, n: int, nodes: list[str], first: int, source: str
+) -> tuple[np.ndarray, float]:
     """GT (n, 2, J, 2) pixels ordered by mask slot (best global thorax-on-mask assignment).
 
     The assignment counts frames ``>= first`` only (the scored frames); returns the GT and the
     share of those counts that agree with it.
     """
-    arr = np.full((n, len(agents), len(nodes), 2), np.nan)
-    ai = {a: i for i, a in enumerate(agents)}
-    ki = {k: i for i, k in enumerate(nodes)}
-    f = gt["frame"].to_numpy()
-    a = gt["agent"].astype(str).map(ai).to_numpy()
-    k = gt["keypoint"].map(ki).to_numpy()
-    arr[f, a, k, 0] = gt["x"].to_numpy()
-    arr[f, a, k, 1] = gt["y"].to_numpy()
-    th = nodes.index("thorax")
-    counts = np.zeros((len(agents), len(agents)))
-    for frame, labels in iter_masks(masks):
-        if frame < first:
-            continue
-        for g in range(len(agents)):
-            x, y = arr[frame, g, th]
-            if np.isfinite(x):
-                yi = int(np.clip(round(y), 0, labels.shape[0] - 1))
-                xi = int(np.clip(round(x), 0, labels.shape[1] - 1))
-                s = int(labels[yi, xi])
-                if 1 <= s <= len(agents):
-                    counts[g, s - 1] += 1
-    rows, cols = linear_sum_assignment(-counts)
-    out = np.full_like(arr, np.nan)
-    for g, s in zip(rows, cols, strict=True):
-        out[:, s] = arr[:, g]
-    agree = counts[rows, cols].sum() / max(counts.sum(), 1)
-    return out, float(agree)
+    match = match_gt_agents(
+        gt[gt["frame"] >= first], None, SLOTS, masks=masks, keypoint="thorax", source=source
+    )
+    by_slot = gt.assign(agent=gt["agent"].astype(str).map(match.slot_of))
+    return point_array(by_slot, n, SLOTS, nodes), match.agreement
 
 
 def to_matrix(gt: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -298,54 +278,6 @@ def to_matrix(gt: np.ndarray, w: int, h: int) -> np.ndarray:
     y[..., 0] /= w
     y[..., 1] /= h
     return y.reshape(len(y), -1)
-
-
-def consistency(kp: np.ndarray, gt: np.ndarray, nodes: list[str]) -> pd.DataFrame:
-    """Per keypoint index: modal nearest GT node, its share of test frames, body-frame spread.
-
-    ``kp`` (n, A, K, 2) with A = 2 (per agent, compared with that agent's GT) or A = 1
-    (B-KinD: compared with the nearest node of either fly).
-    """
-    h, th = nodes.index("head"), nodes.index("thorax")
-    rows = []
-    for a in range(kp.shape[1]):
-        for k in range(kp.shape[2]):
-            p = kp[:, a, k]
-            if kp.shape[1] == 2:
-                cand = gt[:, a][:, None]  # (n, 1, J, 2)
-            else:
-                cand = gt  # (n, 2, J, 2)
-            d = np.linalg.norm(cand - p[:, None, None], axis=-1)  # (n, F, J)
-            d = np.where(np.isfinite(d), d, np.inf).reshape(len(p), -1)
-            ok = np.isfinite(p).all(-1) & np.isfinite(d).any(-1) & (d.min(-1) < np.inf)
-            if not ok.any():
-                continue
-            best = d[ok].argmin(-1)
-            fly = best // len(nodes)
-            node = best % len(nodes)
-            vals, cnt = np.unique(node, return_counts=True)
-            mode = vals[cnt.argmax()]
-            # body frame of the fly the keypoint is nearest to (its own fly for per-agent)
-            g = gt[ok][np.arange(ok.sum()), fly if kp.shape[1] == 1 else 0 * fly + a]
-            v = g[:, h] - g[:, th]
-            ang = np.arctan2(v[:, 1], v[:, 0])
-            rel = p[ok] - g[:, th]
-            bx = np.cos(ang) * rel[:, 0] + np.sin(ang) * rel[:, 1]
-            by = -np.sin(ang) * rel[:, 0] + np.cos(ang) * rel[:, 1]
-            spread = float(np.sqrt(np.nanvar(bx) + np.nanvar(by)))
-            rows.append(
-                (
-                    a + 1 if kp.shape[1] == 2 else 0,
-                    k,
-                    nodes[mode],
-                    cnt.max() / len(node),
-                    float(np.median(d[ok].min(-1))),
-                    spread,
-                )
-            )
-    return pd.DataFrame(
-        rows, columns=["agent", "keypoint", "node", "share", "median_px", "spread_px"]
-    )
 
 
 COLOURS = [
@@ -400,15 +332,6 @@ def overlay(path: Path, clip: Path, frames: list[int], kp: np.ndarray, zoom: int
     tmp.replace(path)
 
 
-def heat_array(table: pd.DataFrame, n: int, agents: list[int], k: int) -> np.ndarray:
-    arr = np.full((n, len(agents), k, 2), np.nan)
-    ai = {a: i for i, a in enumerate(agents)}
-    t = table[table["agent"].isin(agents)]
-    arr[t["frame"].to_numpy(), t["agent"].map(ai).to_numpy(), t["keypoint"].to_numpy(), 0] = t["x"]
-    arr[t["frame"].to_numpy(), t["agent"].map(ai).to_numpy(), t["keypoint"].to_numpy(), 1] = t["y"]
-    return arr
-
-
 # ------------------------------------------------------------------ main
 
 
@@ -442,15 +365,15 @@ def evaluate_video(name: str, args, results: list, parts: dict, consist: dict) -
         heat[vname] = {}
         for part, c in clips.items():
             t = pq.read_table(project.workdir / "heatmaps" / f"{c['id']}.parquet").to_pandas()
-            agents = [1, 2] if dcfg["masking"] == "per_agent" else [0]
-            heat[vname][part] = heat_array(t, c["n"], agents, dcfg["keypoints"])
+            agents = SLOTS if dcfg["masking"] == "per_agent" else [0]
+            heat[vname][part] = point_array(t, c["n"], agents, range(dcfg["keypoints"]))
     assert project is not None
     seg_dir = project.workdir / "segment"
     gts, tracks, agree = {}, {}, {}
     for part, c in clips.items():
         gt = pd.read_parquet(c["keypoints_gt"])
         gts[part], agree[part] = gt_by_slot(
-            gt, seg_dir / f"{c['id']}.masks.parquet", c["n"], nodes, data["agents"], c["first"]
+            gt, seg_dir / f"{c['id']}.masks.parquet", c["n"], nodes, c["first"], c["keypoints_gt"]
         )
         tracks[part] = pq.read_table(seg_dir / f"{c['id']}.tracks.parquet").to_pandas()
     log.info(
@@ -463,8 +386,8 @@ def evaluate_video(name: str, args, results: list, parts: dict, consist: dict) -
     for part, c in clips.items():
         fr = np.arange(c["n"])
         d = {
-            "centroid": mask_centroid_inputs(tracks[part], fr, (w, h), [1, 2])[0],
-            "ellipse": mask_ellipse_inputs(tracks[part], fr, (w, h), [1, 2])[0],
+            "centroid": mask_centroid_inputs(tracks[part], fr, (w, h), SLOTS)[0],
+            "ellipse": mask_ellipse_inputs(tracks[part], fr, (w, h), SLOTS)[0],
         }
         for vname, hv in heat.items():
             kp = hv[part] / np.array([w, h])
@@ -515,7 +438,7 @@ def evaluate_video(name: str, args, results: list, parts: dict, consist: dict) -
     show = np.linspace(test["first"] + 10, test["n"] - 10, 4).round().astype(int).tolist()
     zoom = 256 if w > 512 else None
     for vname, hv in heat.items():
-        consist[(name, vname)] = consistency(hv["test"][test["first"] :], gts["test"], nodes)
+        consist[(name, vname)] = part_consistency(hv["test"][test["first"] :], gts["test"], nodes)
         overlay(
             args.docs / f"real_flies_{name}_{vname}{args.tag}.png",
             Path(test["path"]),
@@ -530,7 +453,7 @@ def evaluate_video(name: str, args, results: list, parts: dict, consist: dict) -
     hd = np.stack(
         [
             tt[tt["agent"] == a].set_index("frame")["heading"].reindex(range(test["n"]))
-            for a in (1, 2)
+            for a in SLOTS
         ],
         axis=1,
     )[test["first"] :]
