@@ -1,15 +1,15 @@
 """Peak memory and speed of every stage on an hour-long video against 3,000 frames of it.
 
-``bkind synth`` writes two videos of ``--frames`` frames each (default 108,000: one hour at
-30 fps, at a small frame size); two projects read them, one whole (``long``) and one cut to the
-first ``--short`` frames of each (``short``, through the project's ``frames:`` range), with the
-same CPU-sized stage settings. Every stage of the product runs in a process of its own
-(``python -m bkind run P --stage S``), whose peak resident memory is read from the kernel
-(``os.wait4``), so each figure is that stage's alone. Memory that does not grow with the video
-is the claim: the table gives the long/short ratio per stage, which should stay below 1.2.
-
-The two projects run one after the other on the same machine (training stages run a fixed
-number of steps, so their wall time does not grow with the video either).
+``bkind synth`` writes a train and a test video of ``--short`` frames (default 3,000, at a
+small frame size); the ``short`` project reads them as they are, the ``long`` one reads the
+same train video and the test clip tiled end to end to ``--frames`` frames (default 108,000:
+one hour at 30 fps), its labels, keypoints and masks tiled to match. The per-video stages
+(segment, heatmaps, features, prediction) and evaluate then see a one-hour video; the training
+stages see the same train video in both (they run a fixed number of steps). Every stage of the
+product runs in a process of its own (``python -m bkind run P --stage S``), whose peak
+resident memory is read from the kernel (``os.wait4``), so each figure is that stage's alone.
+Memory that does not grow with the video is the claim: the table gives the long/short ratio
+per stage, which should stay below 1.2.
 
 Usage::
 
@@ -61,15 +61,61 @@ def run_stage(project: Path, stage: str, log: Path) -> tuple[float, float]:
     return seconds, usage.ru_maxrss * scale
 
 
-def write_projects(data: Path, short: int) -> dict[str, Path]:
-    """The ``long`` and ``short`` projects over the synthetic videos in ``data``."""
+def tile_video(data: Path, video: dict, frames: int, out: Path) -> dict:
+    """``video`` repeated end to end up to ``frames`` frames, with its side inputs to match.
+
+    Rendering an hour of the synthetic world takes hours on two cores; a tiled clip is a
+    long video to every stage (they stream frames and never look back further than a window).
+    """
+    import cv2
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    out.mkdir(parents=True, exist_ok=True)
+    cap = cv2.VideoCapture(str(data / video["path"]))
+    clip = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        clip.append(frame)
+    cap.release()
+    n = len(clip)
+    h, w = clip[0].shape[:2]
+    path = out / f"{video['id']}_long.mp4"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), video["fps"], (w, h))
+    for i in range(frames):
+        writer.write(clip[i % n])
+    writer.release()
+    entry = dict(video, path=str(path.relative_to(data)))
+    for key in ("labels", "keypoints_gt", "masks_gt"):
+        if key not in video:
+            continue
+        table = pq.read_table(data / video[key])
+        parts = []
+        for k in range(0, frames, n):
+            part = table.filter(pc.less(table["frame"], min(n, frames - k)))
+            frame = pc.add(part["frame"], pa.scalar(k, part.schema.field("frame").type))
+            parts.append(part.set_column(part.schema.get_field_index("frame"), "frame", frame))
+        target = out / Path(video[key]).name
+        pq.write_table(pa.concat_tables(parts), target)
+        entry[key] = str(target.relative_to(data))
+    return entry
+
+
+def write_projects(data: Path, frames: int) -> dict[str, Path]:
+    """The ``short`` project (the synthetic videos) and the ``long`` one (its test video tiled)."""
     base = yaml.safe_load((data / "project.yaml").read_text())
+    long_dir = data / f"long_{frames}"
+    videos = [
+        v if v["split"] == "train" else tile_video(data, v, frames, long_dir)
+        for v in base["videos"]
+    ]
     out = {}
-    for name in ("long", "short"):
-        doc = dict(base, workdir=f"work_{name}", stages=STAGES)
-        if name == "short":
-            doc["videos"] = [dict(v, frames=[0, short]) for v in base["videos"]]
+    for name, vids in (("short", base["videos"]), ("long", videos)):
         path = data / f"{name}.yaml"
+        doc = dict(base, workdir=f"work_{name}", stages=STAGES, videos=vids)
         path.write_text(yaml.safe_dump(doc, sort_keys=False))
         out[name] = path
     return out
@@ -86,17 +132,17 @@ def main() -> None:
 
     from stages import STAGES as PRODUCT
 
-    data = args.workdir / f"synth_{args.frames}_{args.size}"
+    data = args.workdir / f"synth_{args.short}_{args.size}"
     if not (data / "project.yaml").is_file():
         t0 = time.perf_counter()
         subprocess.run(
             [sys.executable, "-m", "bkind", "-q", "synth", str(data), "--frames",
-             str(args.frames), "--videos", "2", "--size", args.size, "--seed", "11"],
+             str(args.short), "--videos", "2", "--size", args.size, "--seed", "11"],
             check=True,
             env={**os.environ, "PYTHONPATH": str(ROOT)},
         )  # fmt: skip
-        print(f"synth: {2 * args.frames} frames in {time.perf_counter() - t0:.0f} s")
-    projects = write_projects(data, args.short)
+        print(f"synth: {2 * args.short} frames in {time.perf_counter() - t0:.0f} s")
+    projects = write_projects(data, args.frames)
     results: dict[str, dict[str, tuple[float, float]]] = {}
     for name in ("short", "long"):
         results[name] = {}
@@ -105,11 +151,12 @@ def main() -> None:
             results[name][st.name] = (seconds, mb)
             print(f"{name:>5} {st.name:<10} {seconds:8.1f} s {mb:8.0f} MB", flush=True)
 
-    frames = {"short": 2 * args.short, "long": 2 * args.frames}
+    frames = {"short": 2 * args.short, "long": args.short + args.frames}
     lines = [
-        f"Long-video benchmark, {date.today()}, {cpu_name()}, {os.cpu_count()} cores; two "
-        f"synthetic videos of {args.frames} frames at {args.size} (long) against their first "
-        f"{args.short} frames (short); stage settings {STAGES}.",
+        f"Long-video benchmark, {date.today()}, {cpu_name()}, {os.cpu_count()} cores; a "
+        f"synthetic train video of {args.short} frames and a test video of {args.short} frames "
+        f"(short) or the same clip tiled to {args.frames} frames (long), {args.size}; stage "
+        f"settings {STAGES}.",
         "",
         "| stage | short: s | short: peak MB | long: s | long: peak MB | memory long/short "
         "| long: frames/s |",
