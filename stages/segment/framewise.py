@@ -43,7 +43,7 @@ from stages.segment.background import Blob, SegmentError
 from stages.segment.measure import ABSENT_SHAPE, TrackRows
 from stages.segment.quality import untracked_area
 from stages.segment.run import _check_agent_count, fit_model, no_animal_error, segment_shape
-from stages.segment.tracking import Segment, split_kmeans
+from stages.segment.tracking.blobs import Segment, split_kmeans
 
 log = logging.getLogger(__name__)
 

@@ -23,7 +23,7 @@ import pyarrow as pa
 
 from stages.segment import ABSENT, MERGED, QUALITY_SCHEMA, RELINKED, UNCERTAIN
 from stages.segment.background import Blob
-from stages.segment.tracking import overlap
+from stages.segment.tracking.blobs import overlap
 
 MISSING_SHARE = 0.05
 """Warn when an agent is missing in more than this share of frames."""

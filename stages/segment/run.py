@@ -33,7 +33,8 @@ from stages.segment.background import BackgroundModel, SegmentError, fit_backgro
 from stages.segment.heading import heading_lag
 from stages.segment.measure import ABSENT_SHAPE, TrackRows, core_shape, measure
 from stages.segment.quality import ContactSheet, quality_table, quality_warning, untracked_area
-from stages.segment.tracking import Tracker, relink
+from stages.segment.tracking.relink import relink
+from stages.segment.tracking.tracker import Tracker
 
 log = logging.getLogger(__name__)
 

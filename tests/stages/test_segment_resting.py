@@ -52,7 +52,7 @@ def test_a_long_rest_does_not_make_posture_noise_look_like_identity():
     # made a 20 px area difference look like 8 drifts and the relinker swapped the animals
     # on posture noise after the touch (the shared fly video with a held start: identity
     # consistency 0.896).
-    from stages.segment.tracking import _feature_scales, relink
+    from stages.segment.tracking.relink import _feature_scales, relink
 
     rng = np.random.default_rng(0)
     n, rest = 300, 200

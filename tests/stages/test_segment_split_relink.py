@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from stages.segment.background import Blob
-from stages.segment.tracking import _feature_scales, _pixel_cov, relink, split_gmm
+from stages.segment.tracking.blobs import split_gmm
+from stages.segment.tracking.relink import _feature_scales, relink
+from stages.segment.tracking.tracker import _pixel_cov
 
 H, W = 80, 140
 

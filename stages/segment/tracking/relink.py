@@ -1,0 +1,281 @@
+"""The relinker of ``method: background``: identities re-checked after agents share a blob.
+
+After the tracking pass, :func:`relink` revisits every episode in which agents shared a blob
+(:func:`_episodes`): when they separate, it compares each agent's appearance (area,
+brightness, length; only the features that tell the animals apart, :func:`_feature_scales`)
+and motion in the frames before and after (:func:`_window`), and swaps identities when the
+swapped reading is clearly cheaper (:func:`_swap`, placed in the episode by
+:func:`_swap_frame`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+# The package's name, which the relinker's log lines have always carried (the CLI prints it).
+log = logging.getLogger(__package__)
+
+
+def relink(
+    cx: np.ndarray,
+    cy: np.ndarray,
+    features: np.ndarray,
+    groups: np.ndarray,
+    length: float,
+    margin: float = 2.0,
+    window: int = 25,
+    motion_frames: int = 10,
+) -> tuple[np.ndarray, list[tuple[int, tuple[int, ...]]]]:
+    """Revisit identities after every episode in which agents shared a blob.
+
+    Parameters
+    ----------
+    cx, cy
+        (F, N) centroids per frame and slot (NaN where absent).
+    features
+        (F, N, D) appearance features (e.g. area, brightness, length; NaN where absent).
+    groups
+        (F, N) merged-blob index per frame and slot (-1 when the agent was alone).
+    length
+        Animal length in pixels (scale of the motion cue).
+    margin
+        The swapped reading must be cheaper by more than this to be applied.
+    window
+        Frames before and after an episode whose features are compared.
+    motion_frames
+        Episodes up to this long also use constant-velocity extrapolation.
+
+    Returns
+    -------
+    mapping
+        (F, N) int array: ``mapping[t, s]`` is the final slot (0-based) of provisional slot ``s``.
+    swaps
+        ``(frame, permutation)`` for each applied swap: from ``frame`` on, provisional slot
+        ``s`` (after earlier swaps) becomes ``permutation[s]``. ``frame`` is the first after
+        the episode, or the frame inside it where informative features place the swap.
+    """
+    n_frames, n = cx.shape
+    mapping = np.tile(np.arange(n), (n_frames, 1))
+    if n < 2 or n_frames == 0:
+        return mapping, []
+    cx, cy, features = cx.copy(), cy.copy(), features.copy()
+    alone = groups < 0
+    present = ~np.isnan(cx)
+    # Motion over the drift lag: frames in which nothing moves (animals at rest, a held frame)
+    # show no posture drift and repeat one between-agent difference, so they would make
+    # any feature look informative (see _feature_scales).
+    lag = max(1, min(window, n_frames - 1))
+    moved = np.zeros((n_frames, n), bool)
+    moved[lag:] = np.hypot(cx[lag:] - cx[:-lag], cy[lag:] - cy[:-lag]) >= _DRIFT_MOTION * length
+    scale, informative = _feature_scales(features, alone & present, window, moved)
+    use_features = bool(informative.any())
+    if not use_features:
+        log.info("relink: no feature tells the animals apart; motion only, short episodes")
+    features = features[:, :, informative]
+    scale = scale[informative]
+    episodes = _episodes(groups)
+    swaps: list[tuple[int, tuple[int, ...]]] = []
+    for members, start, end in episodes:
+        members = sorted(members)
+        k = len(members)
+        if end + 1 >= n_frames:
+            continue
+        pre = _window(alone, present, members, start - 1, -1, window)
+        post = _window(alone, present, members, end + 1, +1, window)
+        if pre is None or post is None:
+            continue
+        short = end - start + 1 <= motion_frames
+        if not use_features and not short:
+            continue  # nothing to decide by
+        cost = np.zeros((k, k))
+        if use_features:
+            for a, sa in enumerate(members):
+                fa = np.nanmedian(features[pre, sa], axis=0)
+                for b, sb in enumerate(members):
+                    fb = np.nanmedian(features[post, sb], axis=0)
+                    cost[a, b] = float(np.nansum(np.abs(fa - fb) / scale))
+        if short:
+            gap = post[0] - pre[-1]
+            for a, sa in enumerate(members):
+                p = pre[-2:] if len(pre) >= 2 else pre
+                vx = (cx[p[-1], sa] - cx[p[0], sa]) / max(1, p[-1] - p[0])
+                vy = (cy[p[-1], sa] - cy[p[0], sa]) / max(1, p[-1] - p[0])
+                ex, ey = cx[pre[-1], sa] + vx * gap, cy[pre[-1], sa] + vy * gap
+                for b, sb in enumerate(members):
+                    cost[a, b] += math.hypot(cx[post[0], sb] - ex, cy[post[0], sb] - ey) / length
+        perm = _swap(cost, members, n, margin)
+        if perm is None:
+            continue
+        t = end + 1
+        if use_features:
+            t = _swap_frame(features, pre, members, perm, start, end, scale)
+        inv = np.argsort(perm)
+        cx[t:] = cx[t:, inv]
+        cy[t:] = cy[t:, inv]
+        features[t:] = features[t:, inv]
+        alone[t:] = alone[t:, inv]
+        present[t:] = present[t:, inv]
+        groups = groups.copy()
+        groups[t:] = groups[t:, inv]
+        mapping[t:] = np.asarray(perm)[mapping[t:]]
+        swaps.append((t, tuple(perm)))
+        log.info("relinked slots %s from frame %d", members, t)
+    return mapping, swaps
+
+
+def _swap_frame(
+    features: np.ndarray,
+    pre: np.ndarray,
+    members: list[int],
+    perm: list[int],
+    start: int,
+    end: int,
+    scale: np.ndarray,
+) -> int:
+    """The frame inside an episode from which its slots are swapped by ``perm``.
+
+    Features that tell the animals apart also tell, frame by frame, which part of a split
+    blob is which. The swap is placed at the one change point that best fits those frames
+    (before it the slots match the animals seen before the episode, from it on they match
+    ``perm``); ``end + 1`` when the frames do not ask for an earlier one.
+    """
+    ref = {s: np.nanmedian(features[pre, s], axis=0) for s in members}
+    keep, swap = [], []
+    for t in range(start, end + 1):
+        f = features[t]
+        if np.isnan(f[members]).any():  # a member absent or unmeasured here
+            keep.append(0.0)
+            swap.append(0.0)
+            continue
+        keep.append(sum(float(np.sum(np.abs(ref[s] - f[s]) / scale)) for s in members))
+        swap.append(sum(float(np.sum(np.abs(ref[perm[s]] - f[s]) / scale)) for s in members))
+    # total cost of swapping from start + i: keep before, swap from there on
+    keep_before = np.concatenate([[0.0], np.cumsum(keep)])
+    swap_after = np.concatenate([np.cumsum(swap[::-1])[::-1], [0.0]])
+    return start + int(np.argmin(keep_before + swap_after))
+
+
+def _swap(cost: np.ndarray, members: list[int], n: int, margin: float) -> list[int] | None:
+    """Slot permutation that a (pre, post) cost matrix asks for, or ``None`` to keep slots.
+
+    Applied only when it is cheaper than keeping the slots by more than ``margin``.
+    Post slot ``members[b]`` is really the agent of pre slot ``members[a]`` for each
+    assigned pair ``(a, b)``.
+    """
+    rows, cols = linear_sum_assignment(cost)
+    if np.array_equal(cols, np.arange(len(members))):
+        return None
+    if float(np.trace(cost)) - float(cost[rows, cols].sum()) <= margin:
+        return None
+    perm = list(range(n))
+    for a, b in zip(rows, cols, strict=True):
+        perm[members[b]] = members[a]
+    return perm
+
+
+_DRIFT_MOTION = 0.1
+"""Animal lengths an agent must move over the drift lag for its drift to count."""
+
+
+def _feature_scales(
+    features: np.ndarray,
+    alone: np.ndarray,
+    lag: int,
+    moved: np.ndarray | None = None,
+    min_ratio: float = 8.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per feature: how much it drifts within one agent, and whether it tells agents apart.
+
+    The drift is the robust spread of ``f(t + lag) - f(t)`` of one agent seen alone (posture
+    and lighting change between the windows that :func:`relink` compares). A feature is
+    informative when agents seen alone in the same frame differ by at least ``min_ratio``
+    times that drift: black and white synthetic mice differ by 15-25 drifts in brightness.
+    Same-looking animals differ by 1-3 in every feature, and matching them on features
+    swapped them on posture noise (synthetic mice, 3 of 6 videos). The shared fly videos'
+    male and female differ by about 5 in area and length, and a match on area made a wrong
+    swap on fly_pair_3000, hence the high bar. Both statistics are unaffected by identity
+    swaps of the provisional slots.
+
+    ``moved`` (F, N), when given, says which agents moved enough since ``lag`` frames before:
+    the drift counts those only, and the differences between agents only frames in which
+    one of them moved. Animals at rest drift by noise alone, so a video that is mostly rest
+    (resting flies held for 1500 frames, then 3000 frames of walking) made the area look
+    informative and the relinker swapped the flies after a touch.
+    """
+    n_frames, n, dims = features.shape
+    scale = np.ones(dims)
+    informative = np.zeros(dims, bool)
+    lag = max(1, min(lag, n_frames - 1))
+    if moved is None:
+        moved = np.ones((n_frames, n), bool)
+    active = moved.any(axis=1)
+    for d in range(dims):
+        f = np.where(alone, features[:, :, d], np.nan)
+        if n_frames > lag:
+            within = np.where(moved[lag:], np.abs(f[lag:] - f[:-lag]), np.nan).ravel()
+        else:
+            within = np.array([])
+        between = [np.abs(f[active, a] - f[active, b]) for a in range(n) for b in range(a + 1, n)]
+        within = within[np.isfinite(within)]
+        between = np.concatenate(between) if between else np.array([])
+        between = between[np.isfinite(between)]
+        if len(within) < 10 or len(between) < 10:
+            continue
+        scale[d] = max(1.4826 * float(np.median(within)), 1e-6)
+        informative[d] = float(np.median(between)) >= min_ratio * scale[d]
+    return scale, informative
+
+
+def _episodes(groups: np.ndarray, max_gap: int = 2) -> list[tuple[set[int], int, int]]:
+    """Maximal frame ranges in which a set of slots shared blobs (gaps up to ``max_gap``)."""
+    open_eps: list[list] = []  # [members, start, last]
+    done = []
+    for t in range(groups.shape[0]):
+        g = groups[t]
+        sets: dict[int, set[int]] = {}
+        for s, b in enumerate(g):
+            if b >= 0:
+                sets.setdefault(int(b), set()).add(s)
+        for members in sets.values():
+            if len(members) < 2:
+                continue
+            hit = [e for e in open_eps if e[0] & members]
+            if hit:
+                e = hit[0]
+                for other in hit[1:]:
+                    e[0] |= other[0]
+                    e[1] = min(e[1], other[1])
+                    open_eps.remove(other)
+                e[0] |= members
+                e[2] = t
+            else:
+                open_eps.append([set(members), t, t])
+        for e in list(open_eps):
+            if t - e[2] > max_gap:
+                done.append((e[0], e[1], e[2]))
+                open_eps.remove(e)
+    done.extend((e[0], e[1], e[2]) for e in open_eps)
+    return sorted(done, key=lambda e: e[1])
+
+
+def _window(alone, present, members, t0, step, size) -> np.ndarray | None:
+    """Up to ``size`` frames from ``t0`` in direction ``step`` where all ``members`` are alone."""
+    n_frames = alone.shape[0]
+    out = []
+    t = t0
+    while 0 <= t < n_frames and len(out) < size:
+        ok = all(alone[t, s] and present[t, s] for s in members)
+        if ok:
+            out.append(t)
+        elif out:
+            break
+        t += step
+        if not out and abs(t - t0) > size:
+            break
+    if not out:
+        return None
+    return np.array(sorted(out))
