@@ -40,9 +40,9 @@ from pipeline.progress import progress
 from pipeline.video import iter_frames, prefetch, probe
 from stages.segment import MERGED, UNCERTAIN, SegmentConfig
 from stages.segment.background import Blob, SegmentError
+from stages.segment.detection import check_agent_count, fit_model, no_animal_error, segment_shape
 from stages.segment.measure import ABSENT_SHAPE, TrackRows
 from stages.segment.quality import untracked_area
-from stages.segment.run import _check_agent_count, fit_model, no_animal_error, segment_shape
 from stages.segment.tracking.blobs import Segment, split_kmeans
 
 log = logging.getLogger(__name__)
@@ -193,7 +193,7 @@ def segment_video_framewise(
             flush(writer)
     finally:
         cv2.setNumThreads(cv_threads)
-    _check_agent_count(detected, n_agents, config.agents_mode, path)
+    check_agent_count(detected, n_agents, config.agents_mode, path)
     table = rows.table()
     heading = table.schema.get_field_index("heading")
     tracks = table.set_column(heading, table.schema.field(heading), pa.array(axes, pa.float32()))
