@@ -10,6 +10,7 @@ import time
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -29,14 +30,14 @@ from pipeline.stage import StageContext
 from pipeline.store import atomic_write_bytes
 from pipeline.video import Clip, iter_frames, prefetch, probe
 from stages.segment import ABSENT, RELINKED, SegmentConfig
-from stages.segment.background import SegmentError
+from stages.segment.background import BackgroundModel, SegmentError
 from stages.segment.detection import check_agent_count, fit_model, no_animal_error, segment_shape
 from stages.segment.framewise import segment_video_framewise
 from stages.segment.heading import heading_lag
 from stages.segment.measure import ABSENT_SHAPE, TrackRows
 from stages.segment.quality import ContactSheet, quality_table, quality_warning, untracked_area
 from stages.segment.tracking.relink import relink
-from stages.segment.tracking.tracker import Tracker
+from stages.segment.tracking.tracker import Observation, Tracker
 
 log = logging.getLogger(__name__)
 
@@ -197,6 +198,12 @@ def segment_video(
 ) -> dict:
     """Segment and track a video with the background method.
 
+    The data path: fit the background model (:func:`~stages.segment.detection.fit_model`);
+    segment and track every frame in provisional slots, spooling the masks (:func:`_track`);
+    check what was found (:func:`_check_detections`); relink identities after contacts
+    (:func:`_relink`); write the masks (:func:`_write_masks`) and the tracks
+    (:func:`_track_rows`) in the final slots.
+
     Parameters
     ----------
     path
@@ -230,118 +237,37 @@ def segment_video(
     length = probe(path, fps).n_frames if stop is None else stop
     source, skip, keep = _with_context(path, config.heading_context if stop is None else 0)
     model = fit_model(path, length, n_agents, config, roi_mask)
-    tracker = Tracker(
-        n_agents,
-        model.animal_area,
-        mode=config.agents_mode,
-        max_speed=config.max_speed,
-        weight_distance=config.weight_distance,
-        weight_iou=config.weight_iou,
-        weight_area=config.weight_area,
-        max_missing=config.max_missing,
-        split=config.split,
-        split_thin=config.split_thin,
-    )
     video_info = probe(source, fps)
-    untracked = []  # per frame: foreground where no agent is (see stages.segment.quality)
     n_hint = video_info.n_frames if stop is None else stop
     sheet = ContactSheet(keep if keep is not None else max(1, n_hint - skip))
     t_fit = time.perf_counter()
     spool = _ProvisionalMasks(work_dir, video_id, model.height, model.width, n_agents)
-    shapes: list[list] = []  # per frame: per provisional slot (Shape, score, flags)
-    cx, cy, feats, groups = [], [], [], []
-    detected: list[int] = []  # blobs per frame, to compare with the agent count
     # OpenCV's worker pool costs more than it saves on the small crops worked here, and the
     # decoder's own threads keep the other cores busy (+6% frames/s on the fly video).
     cv_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        expected = 0
         frames = iter_frames(source, stop=stop, gray=True, on_mismatch=config.frame_count_check)
-        for i, gray in progress(prefetch(frames), desc=f"segment {video_id}", total=n_hint):
-            if i != expected:
-                raise SegmentError(f"{path}: frame {i} arrived after frame {expected - 1}")
-            expected += 1
-            blobs, fore = model.detect(gray)
-            detected.append(len(blobs))
-            obs = tracker.update(i, blobs, gray)
-            placed = []  # (slot, x0, y0, mask), painted in slot order by the spool
-            row, fx, fy, ff, fg = [], [], [], [], []
-            for slot, o in enumerate(obs, start=1):
-                seg = o.segment
-                if seg is None:
-                    row.append((ABSENT_SHAPE, 0.0, o.flags, None))
-                    fx.append(math.nan)
-                    fy.append(math.nan)
-                    ff.append((math.nan, math.nan, math.nan))
-                    fg.append(-1)
-                    continue
-                y1, x1 = seg.y0 + seg.mask.shape[0], seg.x0 + seg.mask.shape[1]
-                placed.append((slot, seg.x0, seg.y0, seg.mask))
-                shape, axis = segment_shape(seg, fore, config.heading_axis)
-                row.append((shape, math.exp(-o.cost), o.flags, axis))
-                fx.append(shape.cx)
-                fy.append(shape.cy)
-                bright = float(gray[seg.y0 : y1, seg.x0 : x1][seg.mask].mean())
-                ff.append((shape.area, bright, shape.major))
-                fg.append(o.group)
-            untracked.append(untracked_area(blobs, placed))
-            if i >= skip and (keep is None or i < skip + keep):  # context frames: no masks
-                spool.add(i, placed)
-                flags = [o.flags | (ABSENT if o.segment is None else 0) for o in obs]
-                sheet.offer(i - skip, i, gray, placed, sheet.badness(flags))
-            shapes.append(row)
-            cx.append(fx)
-            cy.append(fy)
-            feats.append(ff)
-            groups.append(fg)
+        frames = progress(prefetch(frames), desc=f"segment {video_id}", total=n_hint)
+        tracked = _track(frames, path, n_agents, model, config, spool, sheet, skip, keep)
         spool.close()
         t_pass = time.perf_counter()
-        n_frames = len(shapes)
-        if n_frames == 0:
-            raise SegmentError(f"{path}: the video has no frames")
-        check_agent_count(detected, n_agents, config.agents_mode, path)
-        cx_a, cy_a = np.array(cx, float), np.array(cy, float)
-        found = int(np.isfinite(cx_a).sum())
-        if found == 0:
-            raise no_animal_error(path, n_frames, model)
-        if config.relink:
-            mapping, swaps = relink(
-                cx_a,
-                cy_a,
-                np.array(feats, float),
-                np.array(groups, int),
-                math.sqrt(model.animal_area),
-                margin=config.relink_margin,
-            )
-        else:
-            mapping, swaps = np.tile(np.arange(n_agents), (n_frames, 1)), []
-        swap_frames = {t for t, _ in swaps}
+        _check_detections(tracked, path, n_agents, model, config)
+        mapping, swaps = _relink(tracked, n_agents, model, config)
         t_relink = time.perf_counter()
-        with masks_writer() as writer:
-            for batch in spool.batches():
-                table = _in_range(_remap_batch(batch, mapping), skip, keep)
-                if table.num_rows:
-                    writer.write(table)
-        rows = TrackRows(video_id, heading_lag(video_info.fps))
-        for t, row in enumerate(shapes):
-            final = [None] * n_agents
-            for s, item in enumerate(row):
-                final[mapping[t, s]] = item
-            for slot, (shape, score, flags, axis) in enumerate(final, start=1):
-                if t in swap_frames:
-                    flags |= RELINKED
-                rows.add(t, slot, shape, score, flags, axis)
+        _write_masks(masks_writer, spool, mapping, skip, keep)
+        rows = _track_rows(tracked, mapping, swaps, video_id, video_info.fps, n_agents)
     finally:
         cv2.setNumThreads(cv_threads)
         spool.remove()
     tracks = _in_range(rows.table(), skip, keep)
+    n_frames = len(tracked.shapes)
     n_frames = n_frames - skip if keep is None else min(keep, n_frames - skip)
     flags = tracks.column("flags").to_numpy()
     t_end = time.perf_counter()
     return {
         "tracks": tracks,
-        "untracked": np.array(untracked[skip : skip + n_frames]),
+        "untracked": np.array(tracked.untracked[skip : skip + n_frames]),
         "sheet": sheet.png(mapping, model.height, model.width),
         "fps": video_info.fps,
         "frames": n_frames,
@@ -361,6 +287,159 @@ def segment_video(
             "write_s": round(t_end - t_relink, 3),
         },
     }
+
+
+@dataclass
+class _Tracked:
+    """What the tracking pass found, per frame and provisional slot (before relinking)."""
+
+    shapes: list[list[tuple]] = field(default_factory=list)  # (Shape, score, flags, core axis)
+    cx: list[list[float]] = field(default_factory=list)  # centroid, NaN where absent
+    cy: list[list[float]] = field(default_factory=list)
+    # The relinker's appearance cues (area, brightness, length), NaN where absent.
+    features: list[list[tuple[float, float, float]]] = field(default_factory=list)
+    groups: list[list[int]] = field(default_factory=list)  # shared merged blob, else -1
+    detected: list[int] = field(default_factory=list)  # blobs per frame, vs the agent count
+    untracked: list[int] = field(default_factory=list)  # foreground where no agent is
+
+    def add(
+        self, obs: list[Observation], gray: np.ndarray, fore, heading_axis: str
+    ) -> list[tuple[int, int, int, np.ndarray]]:
+        """Record one frame's observations; return their ``(slot, x0, y0, mask)`` placements."""
+        placed = []  # (slot, x0, y0, mask), painted in slot order by the spool
+        row, fx, fy, ff, fg = [], [], [], [], []
+        for slot, o in enumerate(obs, start=1):
+            seg = o.segment
+            if seg is None:
+                row.append((ABSENT_SHAPE, 0.0, o.flags, None))
+                fx.append(math.nan)
+                fy.append(math.nan)
+                ff.append((math.nan, math.nan, math.nan))
+                fg.append(-1)
+                continue
+            y1, x1 = seg.y0 + seg.mask.shape[0], seg.x0 + seg.mask.shape[1]
+            placed.append((slot, seg.x0, seg.y0, seg.mask))
+            shape, axis = segment_shape(seg, fore, heading_axis)
+            row.append((shape, math.exp(-o.cost), o.flags, axis))
+            fx.append(shape.cx)
+            fy.append(shape.cy)
+            bright = float(gray[seg.y0 : y1, seg.x0 : x1][seg.mask].mean())
+            ff.append((shape.area, bright, shape.major))
+            fg.append(o.group)
+        self.shapes.append(row)
+        self.cx.append(fx)
+        self.cy.append(fy)
+        self.features.append(ff)
+        self.groups.append(fg)
+        return placed
+
+
+def _track(
+    frames: Iterator[tuple[int, np.ndarray]],
+    path,
+    n_agents: int,
+    model: BackgroundModel,
+    config: SegmentConfig,
+    spool: _ProvisionalMasks,
+    sheet: ContactSheet,
+    skip: int,
+    keep: int | None,
+) -> _Tracked:
+    """Segment and track every frame in provisional slots (:class:`Tracker`).
+
+    The masks of the frames in range (``skip <= i < skip + keep``; the others are context
+    frames) go to ``spool`` and are offered to the contact ``sheet``.
+    """
+    tracker = Tracker(
+        n_agents,
+        model.animal_area,
+        mode=config.agents_mode,
+        max_speed=config.max_speed,
+        weight_distance=config.weight_distance,
+        weight_iou=config.weight_iou,
+        weight_area=config.weight_area,
+        max_missing=config.max_missing,
+        split=config.split,
+        split_thin=config.split_thin,
+    )
+    tracked = _Tracked()
+    expected = 0
+    for i, gray in frames:
+        if i != expected:
+            raise SegmentError(f"{path}: frame {i} arrived after frame {expected - 1}")
+        expected += 1
+        blobs, fore = model.detect(gray)
+        tracked.detected.append(len(blobs))
+        obs = tracker.update(i, blobs, gray)
+        placed = tracked.add(obs, gray, fore, config.heading_axis)
+        tracked.untracked.append(untracked_area(blobs, placed))
+        if i >= skip and (keep is None or i < skip + keep):  # context frames: no masks
+            spool.add(i, placed)
+            flags = [o.flags | (ABSENT if o.segment is None else 0) for o in obs]
+            sheet.offer(i - skip, i, gray, placed, sheet.badness(flags))
+    return tracked
+
+
+def _check_detections(
+    tracked: _Tracked, path, n_agents: int, model: BackgroundModel, config: SegmentConfig
+) -> None:
+    """Raise for a pass with no frames or no animal; warn when the agent count looks wrong."""
+    n_frames = len(tracked.shapes)
+    if n_frames == 0:
+        raise SegmentError(f"{path}: the video has no frames")
+    check_agent_count(tracked.detected, n_agents, config.agents_mode, path)
+    found = int(np.isfinite(np.array(tracked.cx, float)).sum())
+    if found == 0:
+        raise no_animal_error(path, n_frames, model)
+
+
+def _relink(
+    tracked: _Tracked, n_agents: int, model: BackgroundModel, config: SegmentConfig
+) -> tuple[np.ndarray, list[tuple[int, tuple[int, ...]]]]:
+    """The final slot of each provisional slot per frame, and the swaps (:func:`relink`)."""
+    if not config.relink:
+        return np.tile(np.arange(n_agents), (len(tracked.shapes), 1)), []
+    return relink(
+        np.array(tracked.cx, float),
+        np.array(tracked.cy, float),
+        np.array(tracked.features, float),
+        np.array(tracked.groups, int),
+        math.sqrt(model.animal_area),
+        margin=config.relink_margin,
+    )
+
+
+def _write_masks(
+    masks_writer, spool: _ProvisionalMasks, mapping: np.ndarray, skip: int, keep: int | None
+) -> None:
+    """Write the spooled label maps in their final slots, without the context frames."""
+    with masks_writer() as writer:
+        for batch in spool.batches():
+            table = _in_range(_remap_batch(batch, mapping), skip, keep)
+            if table.num_rows:
+                writer.write(table)
+
+
+def _track_rows(
+    tracked: _Tracked,
+    mapping: np.ndarray,
+    swaps: list[tuple[int, tuple[int, ...]]],
+    video_id: str,
+    fps: float,
+    n_agents: int,
+) -> TrackRows:
+    """The tracks of every frame (context frames included) in their final slots."""
+    swap_frames = {t for t, _ in swaps}
+    rows = TrackRows(video_id, heading_lag(fps))
+    for t, row in enumerate(tracked.shapes):
+        final = [None] * n_agents
+        for s, item in enumerate(row):
+            final[mapping[t, s]] = item
+        for slot, (shape, score, flags, axis) in enumerate(final, start=1):
+            if t in swap_frames:
+                flags |= RELINKED
+            rows.add(t, slot, shape, score, flags, axis)
+    return rows
 
 
 def _with_context(path, context: int):
