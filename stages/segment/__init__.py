@@ -65,6 +65,7 @@ import pyarrow as pa
 from pipeline.config import Project, VideoSpec, config_from_dict
 from pipeline.masks import MASKS_SCHEMA
 from pipeline.stage import Artifact, Stage
+from stages.segment.importers import IMPORTERS
 
 ABSENT = 1
 MERGED = 2
@@ -133,8 +134,7 @@ animal-sized foreground was seen where no agent was tracked (NaN on agent rows, 
 which are measured without the video).
 """
 
-METHODS = ("background", "deva", "sam2", "coco-rle", "label-png")
-IMPORT_METHODS = METHODS[1:]
+METHODS = ("background", *IMPORTERS)
 
 
 @dataclass(frozen=True)
@@ -253,7 +253,7 @@ class SegmentConfig:
         sign; see :mod:`stages.segment.framewise`).
     """
 
-    method: Literal["background", "deva", "sam2", "coco-rle", "label-png"] = "background"
+    method: Literal[METHODS] = "background"
     source: str | None = None
     first_index: int = 0
     categories: list[int] = field(default_factory=list)
@@ -292,7 +292,7 @@ class SegmentConfig:
         if not self.tracking and self.method != "background":
             raise ValueError("tracking: false is for method background (imports keep their ids)")
         if self.method == "background" and self.source is not None:
-            raise ValueError("source: only for the importers (deva, sam2, coco-rle, label-png)")
+            raise ValueError(f"source: only for the importers ({', '.join(IMPORTERS)})")
         if self.source is not None and not self.source.strip():
             raise ValueError("source: must not be empty")
         if self.heading_context < 0:
@@ -338,7 +338,7 @@ class SegmentConfig:
         """Where an importer reads this video's masks (``None`` for ``background``)."""
         if self.method == "background":
             return None
-        template = self.source or DEFAULT_SOURCES[self.method]
+        template = self.source or IMPORTERS[self.method].default_source
         try:
             text = template.format(video=video.id)
         except (KeyError, IndexError, ValueError) as exc:
@@ -355,14 +355,6 @@ class SegmentConfig:
             return None
         p = Path(self.roi_mask).expanduser()
         return (p if p.is_absolute() else project.path.parent / p).resolve()
-
-
-DEFAULT_SOURCES = {
-    "deva": "deva/{video}",
-    "sam2": "sam2/{video}",
-    "coco-rle": "masks/{video}.json",
-    "label-png": "labels/{video}",
-}
 
 
 def _config(project: Project) -> SegmentConfig:

@@ -34,6 +34,7 @@ from stages.segment.background import BackgroundModel, SegmentError
 from stages.segment.detection import check_agent_count, fit_model, no_animal_error, segment_shape
 from stages.segment.framewise import segment_video_framewise
 from stages.segment.heading import heading_lag
+from stages.segment.importers.base import import_masks
 from stages.segment.measure import ABSENT_SHAPE, TrackRows
 from stages.segment.quality import ContactSheet, quality_table, quality_warning, untracked_area
 from stages.segment.tracking.relink import relink
@@ -70,8 +71,6 @@ def run(ctx: StageContext) -> None:
             fps=ctx.video.fps,
         )
     else:
-        from stages.segment.importers import import_masks
-
         info = import_masks(
             config.method,
             config.source_path(ctx.project, ctx.video),

@@ -18,7 +18,7 @@ from pycocotools import mask as mask_utils
 
 from pipeline.masks import read_masks
 from stages.segment import ABSENT, OVERLAP
-from stages.segment.importers import MaskImportError
+from stages.segment.importers.base import MaskImportError
 from tests.stages.test_segment import ellipse_world, run_segment, write_frames, write_project
 
 N_FRAMES = 16

@@ -1,47 +1,30 @@
-"""Importers: masks made by other tools, mapped onto stable agent slots 1..N.
+"""What every mask importer shares: reading the masks, and mapping their ids onto agent slots.
 
-Sources (``method``):
-
-``deva``
-    A DEVA output folder: ``Annotations/*.png`` (or ``Annotations/<name>/*.png``), one per
-    frame. 24-bit RGB images decode as ``id = R + 256 G + 65536 B`` (DEVA's long ids); L and
-    P mode images as the pixel value. An optional ``pred.json`` (``annotations`` entries with
-    ``file_name`` and ``segments_info``: ``id``, ``category_id``, ``score``) gives scores and
-    categories.
-``sam2``
-    SAM 2 video-predictor output: a folder of palette PNGs (pixel value = object id), or a
-    folder with one sub-folder of binary PNGs per object (sub-folder name = object id), as
-    written by SAM 2's ``vos_inference.py`` with and without ``--per_obj_png_file``.
-``coco-rle``
-    A JSON file of COCO-style RLE (or polygon) segmentations: a list of annotations, or a
-    dict with ``annotations`` (and optionally ``images`` giving each ``image_id`` a
-    ``frame_id``); each annotation names its frame (``frame``, ``frame_id`` or ``image_id``)
-    and its object (``track_id``, ``instance_id``, ``object_id`` or ``obj_id``). YouTube-VIS
-    results (one entry per object with a per-frame ``segmentations`` list) and MOTS ``.txt``
-    files (``frame id class height width rle``) are read too.
-``label-png``
-    A folder of single-channel label-map PNGs (8 or 16 bit, or palette): pixel value = id.
+An importer (one module of :mod:`stages.segment.importers` per format) gives a
+:class:`Source`, which yields a video's imported masks frame by frame as id maps
+(:class:`FrameMasks`). Folder formats find their files with :func:`numbered_files` and read
+them with :func:`read_id_image`; formats with one mask per object paint them into one id map
+with :func:`combine_objects`.
 
 Frame numbers come from the last integer in each file name (minus ``first_index``); a folder
 whose numbers leave gaps is an error naming the missing frames.
 
-Ids are mapped to slots in two steps, both global over the whole video: tracklets (one per
-source id) are linked end-to-start by one min-cost assignment on mask overlap and distance
-(:func:`link_tracklets`), so an object whose id dies and is re-born under a new id rejoins its
-chain; then the N chains with the largest coverage become slots 1..N (ordered by first
-appearance) and any further chain joins the slot it does not overlap in time and ends
-closest to, or is dropped. Where imported masks overlap, the pixel goes to the object with
-the higher score (the lower id on ties) and both are flagged ``OVERLAP``. Scores are the
-source's (DEVA, COCO) or 1.0 when it has none.
+:func:`import_masks` then maps ids to slots in two steps, both global over the whole video:
+tracklets (one per source id) are linked end-to-start by one min-cost assignment on mask
+overlap and distance (:func:`link_tracklets`), so an object whose id dies and is re-born
+under a new id rejoins its chain; then the N chains with the largest coverage become slots
+1..N (ordered by first appearance) and any further chain joins the slot it does not overlap
+in time and ends closest to, or is dropped (:func:`assign_slots`). Where imported masks
+overlap, the pixel goes to the object with the higher score (the lower id on ties) and both
+are flagged ``OVERLAP``. Scores are the source's (DEVA, COCO) or 1.0 when it has none.
 """
 
 from __future__ import annotations
 
-import json
+import importlib
 import logging
 import math
 import re
-import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,11 +38,14 @@ from pipeline.video import iter_frames, probe
 from stages.segment import OVERLAP
 from stages.segment.background import SegmentError
 from stages.segment.heading import heading_lag
+from stages.segment.importers import IMPORTERS
 from stages.segment.measure import TrackRows, contrast_core, core_shape, measure_label_map
 
-log = logging.getLogger(__name__)
+# The package's name, which the importers' log lines have always carried (the CLI prints it).
+log = logging.getLogger(__package__)
 
-_NUMBER = re.compile(r"(\d+)(?!.*\d)")
+LAST_NUMBER = re.compile(r"(\d+)(?!.*\d)")
+"""The last integer in a name: a mask file's frame number, or an object folder's id."""
 
 
 class MaskImportError(SegmentError):
@@ -90,7 +76,7 @@ def read_id_image(path: Path, allow_rgb: bool = True) -> np.ndarray:
     return arr.astype(np.int64)
 
 
-def _describe_frames(frames: list[int], limit: int = 12) -> str:
+def describe_frames(frames: list[int], limit: int = 12) -> str:
     """``0-3, 7, 9-12`` style list of frame numbers (shortened after ``limit`` ranges)."""
     ranges: list[str] = []
     start = prev = None
@@ -122,7 +108,7 @@ def numbered_files(folder: Path, first_index: int, n_frames: int) -> list[Path]:
     for p in sorted(folder.iterdir()):
         if p.suffix.lower() != ".png" or not p.is_file():
             continue
-        m = _NUMBER.search(p.stem)
+        m = LAST_NUMBER.search(p.stem)
         if m is None:
             raise MaskImportError(f"{p}: file name has no frame number")
         f = int(m.group(1)) - first_index
@@ -134,14 +120,14 @@ def numbered_files(folder: Path, first_index: int, n_frames: int) -> list[Path]:
     extra = sorted(f for f in by_frame if f < 0 or f >= n_frames)
     if extra:
         raise MaskImportError(
-            f"{folder}: mask files for frames {_describe_frames(extra)} outside the video's "
+            f"{folder}: mask files for frames {describe_frames(extra)} outside the video's "
             f"{n_frames} frames (first_index {first_index}; file {by_frame[extra[0]].name})"
         )
     missing = [f for f in range(n_frames) if f not in by_frame]
     if missing:
         raise MaskImportError(
             f"{folder}: no mask file for {len(missing)} of {n_frames} frames: "
-            f"{_describe_frames(missing)} (first_index {first_index})"
+            f"{describe_frames(missing)} (first_index {first_index})"
         )
     return [by_frame[f] for f in range(n_frames)]
 
@@ -181,7 +167,7 @@ class Source:
             )
 
 
-def _combine(h: int, w: int, objects: list[tuple[int, np.ndarray, float]]) -> FrameMasks:
+def combine_objects(h: int, w: int, objects: list[tuple[int, np.ndarray, float]]) -> FrameMasks:
     """Paint per-object boolean masks into one id map; higher score (then lower id) wins."""
     ids = np.zeros((h, w), np.int64)
     scores: dict[int, float] = {}
@@ -197,241 +183,11 @@ def _combine(h: int, w: int, objects: list[tuple[int, np.ndarray, float]]) -> Fr
     return FrameMasks(-1, ids, scores, overlapped)
 
 
-class IdImageFolder(Source):
-    """One id-map PNG per frame (DEVA Annotations, SAM 2 palette PNGs, label-map PNGs)."""
-
-    def __init__(self, folder: Path, *args, allow_rgb: bool = True, meta: dict | None = None):
-        super().__init__(folder, *args)
-        self.files = numbered_files(folder, self.first_index, self.n)
-        self.allow_rgb = allow_rgb
-        self.meta = meta or {}  # file stem -> {id: (category, score)}
-
-    def frames(self) -> Iterator[FrameMasks]:
-        for f, p in enumerate(self.files):
-            ids = read_id_image(p, self.allow_rgb)
-            self._check_size(ids, p, f)
-            info = self.meta.get(p.stem, {})
-            scores = {}
-            if info:
-                drop = [
-                    i
-                    for i, (cat, _) in info.items()
-                    if self.categories and cat not in self.categories
-                ]
-                if drop:
-                    ids[np.isin(ids, drop)] = 0
-                scores = {i: s for i, (_, s) in info.items() if i not in drop}
-            elif self.categories:
-                raise MaskImportError(
-                    f"{p}: categories are set but there is no category information for this frame"
-                )
-            yield FrameMasks(f, ids, scores)
-
-
-def _deva(folder: Path, n: int, h: int, w: int, config) -> Source:
-    ann = folder / "Annotations"
-    if not ann.is_dir():
-        raise MaskImportError(f"{folder}: not a DEVA output folder (no Annotations/ sub-folder)")
-    if not any(p.suffix.lower() == ".png" for p in ann.iterdir()):
-        subs = [p for p in ann.iterdir() if p.is_dir()]
-        if len(subs) == 1:
-            ann = subs[0]
-    meta: dict[str, dict[int, tuple[int, float]]] = {}
-    pred = folder / "pred.json"
-    if pred.is_file():
-        try:
-            data = json.loads(pred.read_text())
-        except json.JSONDecodeError as exc:
-            raise MaskImportError(f"{pred}: not valid JSON ({exc})") from exc
-        for k, a in enumerate(data.get("annotations", []) if isinstance(data, dict) else []):
-            name = a.get("file_name")
-            if name is None:
-                raise MaskImportError(f"{pred}: annotations[{k}] has no file_name")
-            meta[Path(name).stem] = {
-                int(s["id"]): (int(s.get("category_id", 0)), float(s.get("score", 1.0)))
-                for s in a.get("segments_info", [])
-            }
-    return IdImageFolder(ann, n, h, w, config, meta=meta)
-
-
-class PerObjectFolders(Source):
-    """SAM 2 ``--per_obj_png_file`` layout: ``<folder>/<object id>/<frame>.png`` binary masks."""
-
-    def __init__(self, folder: Path, *args):
-        super().__init__(folder, *args)
-        self.objects: list[tuple[int, list[Path]]] = []
-        for k, sub in enumerate(sorted(p for p in folder.iterdir() if p.is_dir())):
-            m = _NUMBER.search(sub.name)
-            oid = int(m.group(1)) + 1 if m else k + 1  # +1: object 0 must not be background
-            self.objects.append((oid, numbered_files(sub, self.first_index, self.n)))
-
-    def frames(self) -> Iterator[FrameMasks]:
-        for f in range(self.n):
-            objs = []
-            for oid, files in self.objects:
-                m = read_id_image(files[f], allow_rgb=True) > 0
-                self._check_size(m, files[f], f)
-                objs.append((oid, m, 1.0))
-            fm = _combine(self.h, self.w, objs)
-            fm.frame = f
-            yield fm
-
-
-def _sam2(folder: Path, n: int, h: int, w: int, config) -> Source:
-    if not folder.is_dir():
-        raise MaskImportError(f"{folder}: SAM 2 mask folder does not exist")
-    subs = [
-        p
-        for p in folder.iterdir()
-        if p.is_dir() and any(q.suffix.lower() == ".png" for q in p.iterdir())
-    ]
-    if subs:
-        return PerObjectFolders(folder, n, h, w, config)
-    return IdImageFolder(folder, n, h, w, config, allow_rgb=False)
-
-
-_OBJECT_KEYS = ("track_id", "instance_id", "object_id", "obj_id")
-_FRAME_KEYS = ("frame", "frame_id", "frame_index", "image_id")
-
-
-class RleFile(Source):
-    """COCO-style RLE / polygon JSON, YouTube-VIS results, or a MOTS text file."""
-
-    def __init__(self, path: Path, *args):
-        super().__init__(path, *args)
-        if not path.is_file():
-            raise MaskImportError(f"{path}: mask file does not exist")
-        self.by_frame: dict[int, list[tuple[int, object, float]]] = {}
-        if path.suffix.lower() == ".txt":
-            self._read_mots()
-        else:
-            self._read_json()
-        extra = sorted(f for f in self.by_frame if f < 0 or f >= self.n)
-        if extra:
-            raise MaskImportError(
-                f"{path}: masks for frames {_describe_frames(extra)} outside the video's "
-                f"{self.n} frames (first_index {self.first_index})"
-            )
-
-    def _add(self, frame: int, oid: int, seg, score: float, category) -> None:
-        if self.categories and category not in self.categories:
-            return
-        self.by_frame.setdefault(frame, []).append((oid, seg, score))
-
-    def _read_mots(self) -> None:
-        for k, line in enumerate(self.path.read_text().splitlines(), start=1):
-            if not line.strip():
-                continue
-            parts = line.split()
-            if len(parts) != 6:
-                raise MaskImportError(
-                    f"{self.path}:{k}: expected 'frame id class height width rle'"
-                )
-            frame, oid, cls, h, w = (int(x) for x in parts[:5])
-            if cls == 10:  # MOTS ignore regions
-                continue
-            seg = {"size": [h, w], "counts": parts[5]}
-            self._add(frame - self.first_index, oid, seg, 1.0, cls)
-
-    def _read_json(self) -> None:
-        try:
-            data = json.loads(self.path.read_text())
-        except json.JSONDecodeError as exc:
-            raise MaskImportError(f"{self.path}: not valid JSON ({exc})") from exc
-        images: dict = {}
-        if isinstance(data, dict):
-            for im in data.get("images", []) or []:
-                if "frame_id" in im or "frame_index" in im:
-                    images[im["id"]] = int(im.get("frame_id", im.get("frame_index")))
-                elif "file_name" in im and _NUMBER.search(Path(im["file_name"]).stem):
-                    images[im["id"]] = int(_NUMBER.search(Path(im["file_name"]).stem).group(1))
-            anns = data.get("annotations")
-            if anns is None:
-                raise MaskImportError(f"{self.path}: JSON object without 'annotations'")
-        else:
-            anns = data
-        if not isinstance(anns, list):
-            raise MaskImportError(f"{self.path}: expected a list of annotations")
-        for k, a in enumerate(anns):
-            where = f"{self.path}: annotations[{k}]"
-            if not isinstance(a, dict):
-                raise MaskImportError(f"{where}: expected an object")
-            score = float(a.get("score", 1.0))
-            cat = a.get("category_id")
-            if "segmentations" in a:  # YouTube-VIS: one entry per object
-                oid = int(a.get("id", a.get("instance_id", k))) + 1  # id 0 is not background
-                for f, seg in enumerate(a["segmentations"]):
-                    if seg:
-                        self._add(f, oid, seg, score, cat)
-                continue
-            key = next((x for x in _OBJECT_KEYS if x in a), None)
-            if key is None:
-                raise MaskImportError(f"{where}: no object id (one of {', '.join(_OBJECT_KEYS)})")
-            fkey = next((x for x in _FRAME_KEYS if x in a), None)
-            if fkey is None:
-                raise MaskImportError(f"{where}: no frame (one of {', '.join(_FRAME_KEYS)})")
-            frame = a[fkey]
-            if fkey == "image_id" and images:
-                if frame not in images:
-                    raise MaskImportError(f"{where}: image_id {frame} not in 'images'")
-                frame = images[frame]
-            if "segmentation" not in a:
-                raise MaskImportError(f"{where}: no 'segmentation'")
-            self._add(int(frame) - self.first_index, int(a[key]) + 1, a["segmentation"], score, cat)
-
-    def _decode(self, seg, frame: int) -> np.ndarray:
-        from pycocotools import mask as mask_utils
-
-        try:
-            if isinstance(seg, list):  # polygons
-                rles = mask_utils.frPyObjects(seg, self.h, self.w)
-                rle = mask_utils.merge(rles)
-            else:
-                h, w = seg["size"]
-                if (h, w) != (self.h, self.w):
-                    raise MaskImportError(
-                        f"{self.path}: mask of frame {frame} is {w}x{h}, the video's frames are "
-                        f"{self.w}x{self.h}"
-                    )
-                counts = seg["counts"]
-                rle = (
-                    mask_utils.frPyObjects(seg, h, w)
-                    if isinstance(counts, list)
-                    else {
-                        "size": [h, w],
-                        "counts": counts.encode() if isinstance(counts, str) else counts,
-                    }
-                )
-            with warnings.catch_warnings():
-                # pycocotools' numpy-2 copy-keyword notice, on every decode
-                warnings.simplefilter("ignore", DeprecationWarning)
-                return mask_utils.decode(rle).astype(bool)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise MaskImportError(f"{self.path}: bad segmentation in frame {frame}: {exc}") from exc
-
-    def frames(self) -> Iterator[FrameMasks]:
-        for f in range(self.n):
-            objs = [
-                (oid, self._decode(seg, f), score) for oid, seg, score in self.by_frame.get(f, [])
-            ]
-            for _, m, _ in objs:
-                self._check_size(m, self.path, f)
-            fm = _combine(self.h, self.w, objs)
-            fm.frame = f
-            yield fm
-
-
 def open_source(method: str, path: Path, n: int, h: int, w: int, config) -> Source:
-    """The :class:`Source` for ``method`` reading ``path``."""
-    if method == "deva":
-        return _deva(path, n, h, w, config)
-    if method == "sam2":
-        return _sam2(path, n, h, w, config)
-    if method == "coco-rle":
-        return RleFile(path, n, h, w, config)
-    if method == "label-png":
-        return IdImageFolder(path, n, h, w, config, allow_rgb=False)
-    raise ValueError(f"unknown import method {method!r}")
+    """The :class:`Source` for ``method`` reading ``path`` (the module :data:`IMPORTERS` names)."""
+    if method not in IMPORTERS:
+        raise ValueError(f"unknown import method {method!r}")
+    return importlib.import_module(IMPORTERS[method].module).open_source(path, n, h, w, config)
 
 
 # ---------------------------------------------------------------------- tracklets and slots
@@ -608,7 +364,7 @@ def import_masks(
     Parameters
     ----------
     method
-        ``deva``, ``sam2``, ``coco-rle`` or ``label-png``.
+        The importer, a key of :data:`stages.segment.importers.IMPORTERS`.
     source
         The resolved source path.
     video_path
