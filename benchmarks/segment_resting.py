@@ -127,7 +127,8 @@ def score(info: dict, points: pd.DataFrame) -> dict:
         "warning": "(not measured)",
     }
     if "untracked" in info:
-        from stages.segment.quality import quality_table, quality_warning
+        from evaluation.mask_quality import quality_warning
+        from stages.segment.quality import quality_table
 
         q = quality_table("v", tracks, 2, info["fps"], info["animal_area"], info["untracked"])
         out["ghost_like"] = float(q.column("ghost_like")[0].as_py())

@@ -46,7 +46,7 @@ class MaskQuality:
     checked
         Whether the segment stage wrote a quality table for it.
     warning
-        Its one-line quality warning (:func:`stages.segment.quality.quality_warning`);
+        Its one-line quality warning (:func:`evaluation.mask_quality.quality_warning`);
         ``None`` when nothing looked wrong (or nothing was checked).
     sheet
         The contact sheet (``segment/<video>.sheet.png``) as PNG bytes; ``None`` when the

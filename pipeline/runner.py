@@ -41,6 +41,7 @@ from pipeline.store import (
     file_stat,
     hash_file,
     hash_text,
+    manifest_file,
     output_record,
     read_manifest,
 )
@@ -95,14 +96,17 @@ def shard_videos(videos: Sequence[VideoSpec], shard: tuple[int, int]) -> list[Vi
 _source_hash_cache: dict[str, str] = {}
 
 
-def _module_files(name: str) -> list[Path]:
+def _module_files(name: str) -> list[tuple[str, Path]]:
+    """The source files of module or package ``name``, each with its path inside it."""
     spec = importlib.util.find_spec(name)
     if spec is None or spec.origin is None:
         raise RunError(f"code module {name!r} of a stage cannot be found")
     origin = Path(spec.origin)
     if spec.submodule_search_locations:
-        return sorted(origin.parent.rglob("*.py"))
-    return [origin]
+        # Paths, not bare names: a package has several __init__.py files.
+        files = sorted(origin.parent.rglob("*.py"))
+        return [(f.relative_to(origin.parent).as_posix(), f) for f in files]
+    return [(origin.name, origin)]
 
 
 def code_version(stage: Stage) -> dict[str, str]:
@@ -112,8 +116,8 @@ def code_version(stage: Stage) -> dict[str, str]:
     if key not in _source_hash_cache:
         parts = []
         for m in modules:
-            for f in _module_files(m):
-                parts.append((m, f.name, hash_file(f)))
+            for rel, f in _module_files(m):
+                parts.append((m, rel, hash_file(f)))
         _source_hash_cache[key] = hash_text(canonical_json(parts))
     return {"package": __version__, "source": _source_hash_cache[key]}
 
@@ -176,8 +180,7 @@ class Runner:
         return [v.id for v in (videos if videos is not None else self.project.videos)]
 
     def manifest_path(self, stage: Stage, video: str | None) -> Path:
-        d = self.project.workdir / stage.name
-        return d / (f"{video}.manifest.json" if video is not None else "manifest.json")
+        return manifest_file(self.project.workdir / stage.name, video)
 
     def _marker(self, stage: Stage, video: str | None) -> Path:
         return self.manifest_path(stage, video).with_suffix(".running")

@@ -281,6 +281,11 @@ class TableWriter:
 # ---------------------------------------------------------------- manifests
 
 
+def manifest_file(stage_dir: Path, video: str | None) -> Path:
+    """Where a stage's manifest lies in its folder: per video, or one for a global stage."""
+    return Path(stage_dir) / (f"{video}.manifest.json" if video is not None else "manifest.json")
+
+
 def read_manifest(path: Path) -> dict[str, Any] | None:
     """The manifest at ``path``, or ``None`` when it is missing or unreadable."""
     try:

@@ -155,7 +155,7 @@ STAGE = Stage(
         "evaluation.metrics",
         "evaluation.regression",
         "evaluation.report",
-        "stages.segment.quality",
+        "evaluation.mask_quality",
     ),
     inputs=_inputs,
     needs=_needs,
@@ -714,10 +714,9 @@ def mask_quality(workdir: Path, videos: list[VideoSpec]) -> list:
         One per shown video; a missing quality table or contact sheet (imported masks draw
         none) is ``None`` there.
     """
+    from evaluation.mask_quality import QUALITY_SCHEMA, quality_warning
     from evaluation.report import MaskQuality
     from pipeline.store import TableSpec, read_table
-    from stages.segment import QUALITY_SCHEMA
-    from stages.segment.quality import quality_warning
 
     out = []
     folder = Path(workdir) / "segment"

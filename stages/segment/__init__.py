@@ -6,7 +6,7 @@
 masks made by other tools (:mod:`stages.segment.importers`): ``deva``, ``sam2``, ``coco-rle``
 and ``label-png``; their ids are mapped onto stable agent slots 1..N.
 
-Outputs per video (see :data:`TRACKS_SCHEMA`, :data:`QUALITY_SCHEMA` and
+Outputs per video (see :data:`TRACKS_SCHEMA`, :data:`evaluation.mask_quality.QUALITY_SCHEMA` and
 :data:`pipeline.masks.MASKS_SCHEMA`):
 
 ``<video>.masks.parquet``
@@ -62,6 +62,7 @@ from typing import Literal
 
 import pyarrow as pa
 
+from evaluation.mask_quality import QUALITY_SCHEMA
 from pipeline.config import Project, VideoSpec, config_from_dict
 from pipeline.masks import MASKS_SCHEMA
 from pipeline.stage import Artifact, Stage
@@ -103,36 +104,6 @@ TRACKS_SCHEMA = pa.schema(
         ("flags", pa.int32()),
     ]
 )
-
-QUALITY_SCHEMA = pa.schema(
-    [
-        ("video_id", pa.string()),
-        ("agent", pa.int16()),
-        ("frames", pa.int32()),
-        ("found", pa.float32()),
-        ("merged", pa.float32()),
-        ("uncertain", pa.float32()),
-        ("relinked", pa.float32()),
-        ("still_s", pa.float32()),
-        ("ghost_like", pa.float32()),
-        ("untracked", pa.float32()),
-        ("area_drift", pa.float32()),
-    ]
-)
-"""Columns of ``<video>.quality.parquet`` (one row per agent slot, plus ``agent = 0``).
-
-Shares are fractions of the video's frames. Agent rows: ``found`` (the agent has a mask),
-``merged``, ``uncertain``, ``relinked`` (its flags), ``still_s`` (its longest motionless run, in
-seconds), ``ghost_like`` (frames inside motionless runs of at least :data:`stages.segment.quality.STILL_RUN_S` seconds
-in which animal-sized foreground was seen where no agent was tracked), ``area_drift`` (largest over
-smallest median mask area of the video's tenths, at least 1 s each, in frames where the agent
-is not merged with another; 1 = steady). ``agent = 0`` is the video:
-``found`` is the share of frames with *every* agent found, ``merged`` / ``uncertain`` /
-``relinked`` the share of frames where any agent has the flag, ``still_s``, ``ghost_like`` and
-``area_drift`` the worst agent's, and ``untracked`` the share of frames in which
-animal-sized foreground was seen where no agent was tracked (NaN on agent rows, and for imported masks,
-which are measured without the video).
-"""
 
 METHODS = ("background", *IMPORTERS)
 
@@ -393,7 +364,7 @@ STAGE = Stage(
         Artifact("quality", QUALITY_SCHEMA),
     ),
     run="stages.segment.run:run",
-    code=("stages.segment", "pipeline.video", "pipeline.masks"),
+    code=("stages.segment", "evaluation.mask_quality", "pipeline.video", "pipeline.masks"),
     inputs=_inputs,
     description="agent masks and stable identities (background subtraction or imported masks)",
 )

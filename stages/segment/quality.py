@@ -6,7 +6,7 @@ background are not found, and the spot where an animal rested can be tracked as 
 the agent was found, merged, uncertain or relinked, how long it stayed motionless, and how
 often it stayed motionless while animal-sized foreground was seen where no agent was tracked
 (what a ghost does: the real animal moves on, untracked), plus the drift of its mask area;
-and it words the results a biologist can act on (:func:`quality_warning`).
+the words a biologist can act on are :func:`evaluation.mask_quality.quality_warning`'s.
 
 The untracked foreground is measured during segmentation (:func:`untracked_area`), from the
 blobs the detector found anyway.
@@ -21,23 +21,11 @@ import cv2
 import numpy as np
 import pyarrow as pa
 
-from stages.segment import ABSENT, MERGED, QUALITY_SCHEMA, RELINKED, UNCERTAIN
+from evaluation.mask_quality import QUALITY_SCHEMA
+from stages.segment import ABSENT, MERGED, RELINKED, UNCERTAIN
 from stages.segment.background import Blob
 from stages.segment.tracking.blobs import overlap
 
-MISSING_SHARE = 0.05
-"""Warn when an agent is missing in more than this share of frames."""
-GHOST_SHARE = 0.05
-"""Warn when an agent is ghost-like (see :data:`QUALITY_SCHEMA`) in more than this share."""
-UNTRACKED_SHARE = 0.05
-"""Warn when animal-sized foreground is seen where no agent is in more than this share."""
-MERGED_SHARE = 0.95
-"""Warn when agents share one foreground blob in more than this share of frames: animals that
-rest in contact do for long stretches (85% of the frames of a synthetic clip whose mice rest
-touching for two thirds of it), but hardly ever in all of a video, as when one animal is
-part of the background and the other is split in two (100%)."""
-AREA_DRIFT = 2.0
-"""Warn when an agent's median mask area changes more than this factor across the video."""
 STILL_RUN_S = 2.0
 """Motionless runs shorter than this (seconds) do not count as ghost-like."""
 STILL_LENGTHS = 0.05
@@ -195,58 +183,6 @@ def quality_table(
         if name not in columns:
             columns[name] = [r[name] for r in rows]
     return pa.table(columns, schema=QUALITY_SCHEMA)
-
-
-def _percent(share: float) -> str:
-    return f"{100 * share:.0f}%" if share >= 0.01 else f"{100 * share:.1f}%"
-
-
-def quality_warning(video_id: str, quality: pa.Table) -> str | None:
-    """One line saying, in plain words, what looks wrong with a video's masks (``None``: nothing).
-
-    Parameters
-    ----------
-    video_id
-        The video, named in the line.
-    quality
-        Its :func:`quality_table`.
-    """
-    rows = quality.to_pylist()
-    problems = []
-    for r in rows[1:]:
-        if 1.0 - r["found"] > MISSING_SHARE:
-            problems.append(
-                f"animal {r['agent']} was not found in {_percent(1 - r['found'])} of frames"
-            )
-    ghosts = [r for r in rows[1:] if r["ghost_like"] > GHOST_SHARE]  # NaN compares False
-    for r in ghosts:
-        problems.append(
-            f"animal {r['agent']} sits motionless in {_percent(r['ghost_like'])} of frames "
-            "while something animal-sized is seen where no animal is tracked (it may be a "
-            "ghost: the spot where an animal rested, not an animal)"
-        )
-    video = rows[0]
-    if video["untracked"] > UNTRACKED_SHARE and not ghosts:  # a ghost says it already
-        problems.append(
-            f"something animal-sized is seen where no animal is tracked in "
-            f"{_percent(video['untracked'])} of frames"
-        )
-    if video["merged"] > MERGED_SHARE:
-        problems.append(
-            f"the animals share one blob in {_percent(video['merged'])} of frames - one may be "
-            "part of the background and another split in two, or they huddle"
-        )
-    for r in rows[1:]:
-        if r["area_drift"] > AREA_DRIFT:
-            problems.append(f"animal {r['agent']}'s mask size changes {r['area_drift']:.1f}-fold")
-    if not problems:
-        return None
-    return (
-        f"video {video_id}: masks look wrong: "
-        + "; ".join(problems)
-        + f". Check segment/{video_id}.quality.parquet and the masks; animals that rest "
-        "can be part of the background"
-    )
 
 
 class ContactSheet:

@@ -18,6 +18,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from evaluation.mask_quality import quality_warning
 from pipeline.masks import (
     MASKS_SCHEMA,
     SparseLabelPng,
@@ -36,7 +37,7 @@ from stages.segment.framewise import segment_video_framewise
 from stages.segment.heading import heading_lag
 from stages.segment.importers.base import import_masks
 from stages.segment.measure import ABSENT_SHAPE, TrackRows
-from stages.segment.quality import ContactSheet, quality_table, quality_warning, untracked_area
+from stages.segment.quality import ContactSheet, quality_table, untracked_area
 from stages.segment.tracking.relink import relink
 from stages.segment.tracking.tracker import Observation, Tracker
 

@@ -13,9 +13,10 @@ import pytest
 
 from bkind.project import Runner, load_project
 from evaluation.identity import mask_metrics
+from evaluation.mask_quality import QUALITY_SCHEMA, quality_warning
 from pipeline.masks import masks_table
-from stages.segment import ABSENT, QUALITY_SCHEMA, TRACKS_SCHEMA
-from stages.segment.quality import ContactSheet, quality_table, quality_warning
+from stages.segment import ABSENT, TRACKS_SCHEMA
+from stages.segment.quality import ContactSheet, quality_table
 from tests.stages.test_segment import H, W, ellipse_world, run_segment, write_frames, write_project
 
 
