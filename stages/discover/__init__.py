@@ -393,5 +393,5 @@ STAGE = Stage(
     videos=_train_videos,
     inputs=_inputs,
     description="self-supervised keypoint discovery (B-KinD-multi; masking: none = B-KinD)",
-    distributed=True,  # torchrun: DistributedDataParallel, rank 0 writes (stages.discover.train)
+    distributed=True,  # torchrun: DistributedDataParallel, rank 0 writes (stages.discover.ddp)
 )

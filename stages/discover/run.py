@@ -2,7 +2,7 @@
 
 Under ``torchrun`` every rank runs this function: each builds the same training pairs (in a
 cache folder of its own), trains its share of every global batch (see
-:mod:`stages.discover.train`), and rank 0 alone writes ``model.pt``, the history, the config and
+:mod:`stages.discover.ddp`), and rank 0 alone writes ``model.pt``, the history, the config and
 the pictures, and records them for the manifest.
 """
 
@@ -27,7 +27,8 @@ from pipeline.store import (
 from pipeline.video import source_range
 from stages.discover import weight_files
 from stages.discover.data import VideoSource, build_training_data
-from stages.discover.train import json_config, local_batch_size, model_file, train
+from stages.discover.ddp import local_batch_size
+from stages.discover.train import json_config, model_file, train
 
 log = logging.getLogger(__name__)
 

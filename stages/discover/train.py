@@ -10,18 +10,8 @@ with ``torch.load(..., weights_only=True)``. One is resumed only when its key (t
 :data:`stages.discover.NON_MATH_FIELDS`, and less ``epochs`` under a constant learning rate, plus
 the data fingerprint) matches.
 
-Several processes (``torchrun --nproc_per_node G -m pipeline run PROJECT.yaml --stage discover``,
-keyed on ``RANK``, ``LOCAL_RANK`` and ``WORLD_SIZE``): every rank builds the same model from the
-same seed, converts its BatchNorm layers to synchronised ones (:func:`sync_batchnorm`: the batch
-statistics are those of the global batch, as in one process) and is wrapped in
-DistributedDataParallel. The global batch is ``batch_size`` whatever G is: every step takes the
-same ``batch_size`` positions of the epoch's pair order as a single process would, and rank r
-trains on its r-th contiguous share of ``batch_size / G`` of them (:class:`RankSampler`), with
-the augmentation of each position unchanged. The logged losses are the means over ranks (the
-global batch's loss). Rank 0 alone writes checkpoints, pictures and the history; every rank
-waits for a checkpoint to be on disk before going on, and on resume every rank loads the same
-checkpoint. Every rank keeps the same torch random state (dropout masks repeat across ranks),
-so the one state that rank 0 checkpoints resumes every rank exactly.
+Under ``torchrun`` every rank runs :func:`train` on its share of every global batch and rank 0
+alone writes into ``out_dir``; the DistributedDataParallel parts are in :mod:`stages.discover.ddp`.
 """
 
 from __future__ import annotations
@@ -52,6 +42,13 @@ from stages.discover.data import (
     TrainingData,
     agent_masks,
     epoch_order,
+)
+from stages.discover.ddp import (
+    RankSampler,
+    global_values,
+    local_batch_size,
+    sync_batchnorm,
+    wrap_model,
 )
 from stages.discover.losses import (
     VGGPerceptual,
@@ -127,127 +124,6 @@ def amp_dtype(precision: str, device: str) -> torch.dtype | None:
     if precision == "auto":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
     return {"bf16": torch.bfloat16, "fp16": torch.float16}[precision]
-
-
-def local_batch_size(batch_size: int, world_size: int) -> int:
-    """Pairs per rank and step when ``world_size`` ranks share a global batch of ``batch_size``.
-
-    Raises ``ValueError`` when the global batch does not split evenly.
-    """
-    if batch_size % world_size:
-        raise ValueError(
-            f"stages.discover.batch_size: {batch_size} does not split over WORLD_SIZE={world_size} "
-            f"processes; the global batch must be a multiple of the number of processes "
-            f"(e.g. {world_size * max(1, batch_size // world_size)})"
-        )
-    return batch_size // world_size
-
-
-class RankSampler(EpochSampler):
-    """:class:`EpochSampler` keys of one rank: its share of every global batch.
-
-    Step s of the epoch takes positions ``s * batch .. s * batch + batch - 1`` of the epoch's
-    order, as in one process; rank r gets the r-th contiguous ``batch / world`` of them.
-    """
-
-    def __init__(
-        self, order: np.ndarray, epoch: int, start_step: int, batch: int, rank: int, world: int
-    ):
-        super().__init__(order, epoch, start_step * batch)
-        self.batch, self.local = batch, batch // world
-        self.offset = rank * self.local
-
-    def __iter__(self):
-        for base in range(self.start, len(self.order), self.batch):
-            for pos in range(base + self.offset, base + self.offset + self.local):
-                yield (self.epoch, pos, int(self.order[pos]))
-
-    def __len__(self) -> int:
-        return (len(self.order) - self.start) // self.batch * self.local
-
-
-class _AllReduceSum(torch.autograd.Function):
-    """Sum over ranks whose gradient is the sum of every rank's upstream gradient."""
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        import torch.distributed as dist
-
-        out = x.clone()
-        dist.all_reduce(out)
-        return out
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        import torch.distributed as dist
-
-        grad = grad.contiguous().clone()
-        dist.all_reduce(grad)
-        return grad
-
-
-class GlobalBatchNorm2d(nn.BatchNorm2d):
-    """BatchNorm2d whose training statistics are those of the global batch over all ranks.
-
-    ``torch.nn.SyncBatchNorm`` does this on GPUs only; this version runs on any device and
-    backend (gloo on CPUs). The statistics are exact two-pass ones (mean, then the mean squared
-    deviation from it), summed over ranks by a differentiable all-reduce, so the gradients flow
-    through the other ranks' share of the statistics as well.
-    Outside training, or without a process group, it is a plain BatchNorm2d.
-    """
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        import torch.distributed as dist
-
-        if not (self.training and dist.is_available() and dist.is_initialized()):
-            return super().forward(x)
-        all_reduce = _AllReduceSum.apply
-        c = x.shape[1]
-        count = x.new_tensor([x.numel() // c])
-        total = all_reduce(torch.cat([x.sum((0, 2, 3)), count]))
-        n = total[c]
-        mean = total[:c] / n
-        centred = x - mean.view(1, c, 1, 1)
-        var = all_reduce(centred.pow(2).sum((0, 2, 3))) / n
-        if self.track_running_stats and self.running_mean is not None:
-            with torch.no_grad():
-                self.num_batches_tracked.add_(1)
-                f = (
-                    1.0 / float(self.num_batches_tracked)
-                    if self.momentum is None
-                    else self.momentum
-                )
-                unbiased = var * n / (n - 1).clamp(min=1)
-                self.running_mean.mul_(1 - f).add_(mean.detach(), alpha=f)
-                self.running_var.mul_(1 - f).add_(unbiased.detach(), alpha=f)
-        y = centred * torch.rsqrt(var + self.eps).view(1, c, 1, 1)
-        if self.affine:
-            y = y * self.weight.view(1, c, 1, 1) + self.bias.view(1, c, 1, 1)
-        return y
-
-
-def sync_batchnorm(module: nn.Module, device: str) -> nn.Module:
-    """Replace every BatchNorm2d by a synchronised one (weights and running statistics kept).
-
-    ``torch.nn.SyncBatchNorm`` on CUDA, :class:`GlobalBatchNorm2d` elsewhere. The state-dict
-    keys do not change, so checkpoints and ``model.pt`` load into a plain model.
-    """
-    if device == "cuda":
-        return nn.SyncBatchNorm.convert_sync_batchnorm(module)
-    if type(module) is nn.BatchNorm2d:
-        new = GlobalBatchNorm2d(
-            module.num_features,
-            module.eps,
-            module.momentum,
-            module.affine,
-            module.track_running_stats,
-        )
-        new.load_state_dict(module.state_dict())
-        new.train(module.training)
-        return new
-    for name, child in module.named_children():
-        module.add_module(name, sync_batchnorm(child, device))
-    return module
 
 
 def learning_rate(cfg: DiscoverConfig, step: int, total: int) -> float:
@@ -536,9 +412,7 @@ def train(
     model: nn.Module = net
     if world.enabled:
         # Every rank has loaded the same state (DDP also broadcasts rank 0's parameters).
-        model = nn.parallel.DistributedDataParallel(
-            net, device_ids=[world.local_rank] if device == "cuda" else None
-        )
+        model = wrap_model(net, world.local_rank, device)
 
     def checkpoint() -> None:
         if main:
@@ -593,7 +467,7 @@ def train(
                 device_type="cuda", dtype=dtype or torch.float32, enabled=dtype is not None
             ):
                 terms = compute_losses(model, batch, cfg, epoch, step, vgg)
-            values = _global_values(terms, world.world_size)
+            values = global_values(terms, world.world_size)
             # Every rank sees the same global loss, so all of them stop together.
             if not math.isfinite(values["loss"]):
                 raise FloatingPointError(
@@ -657,18 +531,6 @@ def train(
     }
     net.eval()
     return TrainResult(net, mcfg, history, info, overlays)
-
-
-def _global_values(terms: dict[str, torch.Tensor], world_size: int) -> dict[str, float]:
-    """The loss terms of the global batch: this rank's, averaged over ranks."""
-    names = list(terms)
-    local = torch.stack([terms[k].detach().float() for k in names])
-    if world_size > 1:
-        import torch.distributed as dist
-
-        dist.all_reduce(local)
-        local = local / world_size
-    return dict(zip(names, local.tolist(), strict=True))
 
 
 def model_file(result: TrainResult) -> dict[str, Any]:
