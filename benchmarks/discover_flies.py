@@ -27,10 +27,11 @@ from pipeline.runner import Runner
 from pipeline.video import probe, read_frames
 from stages.discover import STAGE as DISCOVER
 from stages.discover import DiscoverConfig
+from stages.discover.checkpoint import model_file
 from stages.discover.data import VideoSource, build_training_data
 from stages.discover.inference import load_model, predict
 from stages.discover.plots import overlay_grid
-from stages.discover.train import model_file, train
+from stages.discover.train import train
 from stages.segment import STAGE as SEGMENT
 
 VIDEO = flies() / "centered_pair_low_quality.mp4"

@@ -48,6 +48,8 @@ HISTORY_SCHEMA = pa.schema(
 )
 """``history.parquet``: one row per optimiser step (``step`` from 1, ``epoch`` from 0, the
 weighted ``loss`` and its unweighted terms, the learning rate, and cumulative training seconds)."""
+HISTORY_COLUMNS = tuple(HISTORY_SCHEMA.names)
+"""The history's columns in order: the keys of a training step's row."""
 
 # Fields that change how training is carried out but not its result: a checkpoint written
 # under different values of these can still be resumed.

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from pipeline.errors import BkindError
+from stages.discover.checkpoint import MODEL_FORMAT, load_checkpoint
 from stages.discover.geometry import (
     Affine,
     Pose,
@@ -32,7 +33,6 @@ from stages.discover.geometry import (
     warp_labels,
 )
 from stages.discover.model import BKinD, Keypoints
-from stages.discover.train import MODEL_FORMAT, load_checkpoint
 
 
 class ModelFileError(BkindError):

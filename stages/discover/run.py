@@ -26,9 +26,10 @@ from pipeline.store import (
 )
 from pipeline.video import source_range
 from stages.discover import weight_files
+from stages.discover.checkpoint import json_config, model_file
 from stages.discover.data import VideoSource, build_training_data
 from stages.discover.ddp import local_batch_size
-from stages.discover.train import json_config, model_file, train
+from stages.discover.train import train
 
 log = logging.getLogger(__name__)
 

@@ -5,10 +5,8 @@ sample's augmentation and each step's rotation depend only on (seed, epoch, posi
 dropout draws from torch's global generator, whose state is checkpointed. A run resumed from a
 checkpoint therefore takes the same steps as an uninterrupted one (bitwise on CPU).
 
-Checkpoints (``<out_dir>/checkpoints/last.pt``) hold only tensors and plain containers and load
-with ``torch.load(..., weights_only=True)``. One is resumed only when its key (the config less
-:data:`stages.discover.NON_MATH_FIELDS`, and less ``epochs`` under a constant learning rate, plus
-the data fingerprint) matches.
+Checkpoints (``<out_dir>/checkpoints/last.pt``) and ``model.pt`` are in
+:mod:`stages.discover.checkpoint`.
 
 Under ``torchrun`` every rank runs :func:`train` on its share of every global batch and rank 0
 alone writes into ``out_dir``; the DistributedDataParallel parts are in :mod:`stages.discover.ddp`.
@@ -16,10 +14,8 @@ alone writes into ``out_dir``; the DistributedDataParallel parts are in :mod:`st
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
-import pickle
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -34,8 +30,17 @@ from torch import nn
 
 from pipeline.distributed import barrier, dist_info, init_process_group
 from pipeline.progress import progress
-from pipeline.store import ArtifactError, atomic_path, canonical_json, hash_text
-from stages.discover import NON_MATH_FIELDS, DiscoverConfig
+from pipeline.store import ArtifactError
+from stages.discover import HISTORY_COLUMNS, DiscoverConfig
+from stages.discover.checkpoint import (
+    checkpoint_state,
+    json_config,
+    load_checkpoint,
+    restore,
+    resumable,
+    resume_key,
+    save_checkpoint,
+)
 from stages.discover.data import (
     EpochSampler,
     PairDataset,
@@ -64,19 +69,6 @@ from stages.discover.model import BKinD
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_FORMAT = "bkind-discover-checkpoint/1"
-MODEL_FORMAT = "bkind-discover-model/1"
-HISTORY_COLUMNS = (
-    "step",
-    "epoch",
-    "loss",
-    "reconstruction",
-    "separation",
-    "equivariance",
-    "lr",
-    "seconds",
-)
-
 
 @dataclass
 class TrainResult:
@@ -99,22 +91,6 @@ def model_config(cfg: DiscoverConfig, data: TrainingData, recon: str) -> dict[st
         recon_loss_used=recon,
     )
     return d
-
-
-def json_config(cfg: DiscoverConfig) -> dict[str, Any]:
-    """The config as plain JSON types (tuples become lists)."""
-    d = dataclasses.asdict(cfg)
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
-
-
-def resume_key(cfg: DiscoverConfig, fingerprint: str) -> str:
-    """Hash of everything that determines the training trajectory."""
-    d = json_config(cfg)
-    for k in NON_MATH_FIELDS:
-        d.pop(k, None)
-    if cfg.schedule == "constant":
-        d.pop("epochs")  # more epochs under a constant rate simply continue the same run
-    return hash_text(canonical_json([d, fingerprint]))
 
 
 def amp_dtype(precision: str, device: str) -> torch.dtype | None:
@@ -285,52 +261,6 @@ def build_model(mcfg: dict[str, Any], device: str) -> BKinD:
     return model
 
 
-def _rng_state(device: str) -> dict[str, Any]:
-    state: dict[str, Any] = {"torch": torch.get_rng_state()}
-    if device == "cuda":
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def _set_rng_state(state: dict[str, Any], device: str) -> None:
-    torch.set_rng_state(state["torch"])
-    if device == "cuda" and "cuda" in state:
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _history_tensors(rows: list[dict[str, float]]) -> dict[str, torch.Tensor]:
-    return {c: torch.tensor([r[c] for r in rows], dtype=torch.float64) for c in HISTORY_COLUMNS}
-
-
-def _history_rows(t: dict[str, torch.Tensor]) -> list[dict[str, float]]:
-    n = len(t["step"])
-    return [{c: t[c][i].item() for c in HISTORY_COLUMNS} for i in range(n)]
-
-
-def save_checkpoint(path: Path, obj: dict[str, Any]) -> None:
-    """``torch.save`` atomically."""
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
-
-
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Load a checkpoint with ``weights_only=True`` (a checkpoint cannot run code).
-
-    Raises
-    ------
-    ArtifactError
-        Naming the file, when it is not a readable checkpoint (truncated, overwritten, or
-        holding objects that ``weights_only`` refuses).
-    """
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError) as exc:
-        first_line = (str(exc).splitlines() or [""])[0]
-        raise ArtifactError(
-            f"{path}: not a readable checkpoint ({type(exc).__name__}: {first_line})"
-        ) from exc
-
-
 def train(
     data: TrainingData,
     cfg: DiscoverConfig,
@@ -398,14 +328,8 @@ def train(
             ck = load_checkpoint(ckpt_path)
         except ArtifactError as exc:
             raise ArtifactError(f"{exc}; `bkind run --force` trains afresh") from exc
-        if isinstance(ck, dict) and ck.get("format") == CHECKPOINT_FORMAT and ck.get("key") == key:
-            net.load_state_dict(ck["model"])
-            opt.load_state_dict(ck["optimizer"])
-            if ck.get("scaler"):
-                scaler.load_state_dict(ck["scaler"])
-            _set_rng_state(ck["rng"], device)
-            step, elapsed = int(ck["step"]), float(ck["elapsed"])
-            rows = _history_rows(ck["history"])
+        if resumable(ck, key):
+            step, elapsed, rows = restore(ck, net, opt, scaler, device)
             log.info("resuming from %s at step %d of %d", ckpt_path, step, total)
         else:
             log.info("ignoring checkpoint %s: written for other settings or data", ckpt_path)
@@ -418,18 +342,7 @@ def train(
         if main:
             save_checkpoint(
                 ckpt_path,
-                {
-                    "format": CHECKPOINT_FORMAT,
-                    "key": key,
-                    "model": net.state_dict(),
-                    "optimizer": opt.state_dict(),
-                    "scaler": scaler.state_dict() if scaler.is_enabled() else {},
-                    "rng": _rng_state(device),
-                    "step": step,
-                    "elapsed": elapsed,
-                    "history": _history_tensors(rows),
-                    "config": mcfg,
-                },
+                checkpoint_state(key, mcfg, net, opt, scaler, device, step, elapsed, rows),
             )
         # No rank goes on (and possibly stops) before the checkpoint of this step is on disk.
         barrier()
@@ -531,14 +444,3 @@ def train(
     }
     net.eval()
     return TrainResult(net, mcfg, history, info, overlays)
-
-
-def model_file(result: TrainResult) -> dict[str, Any]:
-    """The content of ``model.pt``: weights, resolved config and training facts."""
-    state = {k: v.detach().cpu().contiguous() for k, v in result.model.state_dict().items()}
-    return {
-        "format": MODEL_FORMAT,
-        "model": state,
-        "config": result.model_config,
-        "meta": result.info,
-    }

@@ -41,9 +41,10 @@ import torch
 import yaml
 
 from stages.discover import DiscoverConfig
+from stages.discover.checkpoint import load_checkpoint
 from stages.discover.data import EpochSampler, VideoSource, build_training_data, epoch_order
 from stages.discover.ddp import GlobalBatchNorm2d, RankSampler, local_batch_size, sync_batchnorm
-from stages.discover.train import load_checkpoint, train
+from stages.discover.train import train
 from tests.stages.discover.conftest import FRAME_MODE, tiny_config
 
 REPO = Path(__file__).resolve().parents[3]

@@ -8,10 +8,11 @@ import torch
 
 from pipeline.config import ProjectError, config_from_dict
 from stages.discover import DiscoverConfig
+from stages.discover.checkpoint import model_file
 from stages.discover.data import PairDataset, VideoSource, build_training_data
 from stages.discover.inference import load_model, predict
 from stages.discover.losses import cs_target, dilate
-from stages.discover.train import agent_boxes, model_file, prepare_batch, train
+from stages.discover.train import agent_boxes, prepare_batch, train
 from tests.stages.discover.conftest import render_ellipses, tiny_config
 
 

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from stages.discover.checkpoint import load_checkpoint, model_file
 from stages.discover.data import VideoSource, build_training_data
 from stages.discover.inference import load_model, predict
-from stages.discover.train import load_checkpoint, model_file, train
+from stages.discover.train import train
 from tests.stages.discover.conftest import render_ellipses, tiny_config
 
 
