@@ -19,8 +19,8 @@ import torch
 
 from stages.discover import DiscoverConfig
 from stages.discover.data import TrainingData
-from stages.discover.losses import resolve_recon_loss
-from stages.discover.train import build_model, compute_losses, model_config, prepare_batch
+from stages.discover.losses import compute_losses, resolve_recon_loss
+from stages.discover.train import build_model, model_config, prepare_batch
 
 # masking and decoder_gaussians of each timed variant
 VARIANTS = {

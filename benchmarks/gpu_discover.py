@@ -20,13 +20,8 @@ from discover_step import synthetic_data  # noqa: E402  (benchmarks/ is the scri
 
 from stages.discover import DiscoverConfig
 from stages.discover.data import PairDataset, TrainingData
-from stages.discover.train import (
-    amp_dtype,
-    build_model,
-    compute_losses,
-    model_config,
-    prepare_batch,
-)
+from stages.discover.losses import compute_losses
+from stages.discover.train import amp_dtype, build_model, model_config, prepare_batch
 
 
 def time_steps(cfg: DiscoverConfig, data: TrainingData, device: str, steps: int, warmup: int):

@@ -1,4 +1,4 @@
-"""Reconstruction target and losses of the discovery model.
+"""The discovery model's losses: reconstruction target, loss terms, and one step's loss.
 
 - Target: S = 1 - cs(I_t, I_t+T), the contrast-structure term of SSIM (11-pixel Gaussian window,
   sigma 1.5, averaged over colour channels) smoothed by an 11-pixel Gaussian of sigma 1, as in
@@ -13,17 +13,43 @@
   keypoints of the input (the latter detached, as in the B-KinD code).
 
 Agents whose mask is empty in a frame are left out of every keypoint loss.
+
+:func:`compute_losses` runs the model on one step's :class:`Batch` (made by
+:func:`stages.discover.train.prepare_batch`) and returns every term and their weighted sum
+``loss``. Under ``torchrun`` it weights each rank's keypoint terms so that the ranks together
+optimise the global batch's means over present agents (:func:`_rank_shares`).
+
+Adding a loss
+-------------
+1. Config: a weight field ``<name>_weight`` (0: off) and its parameters in
+   :class:`stages.discover.DiscoverConfig`, documented under "Target and losses" and
+   range-checked in its ``validate``; then regenerate ``docs/configuration.md``
+   (``scripts/config_reference.py``). A new field enters the checkpoints' resume key by itself.
+2. The term: a function in this module, beside the others. A mean over present agents goes
+   into :func:`compute_losses` as a ``(value, count)`` pair, like ``seps`` and ``eqs``, so that
+   :func:`_rank_shares` keeps the multi-process objective that of one process.
+3. Assembly: in :func:`compute_losses`, add ``weight * term`` to ``loss`` and the unweighted
+   term to the returned dict (behind ``curriculum_epoch`` if it should wait, like the keypoint
+   terms).
+4. History: every key of that dict is a column of ``history.parquet`` (averaged over ranks by
+   :func:`stages.discover.ddp.global_values`): add it as a float64 column to
+   :data:`stages.discover.HISTORY_SCHEMA` (the trainer's rows and the checkpoint's history
+   follow that schema), and to the columns of :func:`stages.discover.plots.loss_curve` to see
+   it in ``loss.png``.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stages.discover.model import WeightsError, imagenet_weights_path, load_state_dict_file
+from stages.discover import DiscoverConfig
+from stages.discover.model import BKinD, WeightsError, imagenet_weights_path, load_state_dict_file
 
 # (pixel term, relu1_2, relu2_2, relu3_2, relu4_2, relu5_2) normalisers of the B-KinD code.
 PERCEPTUAL_NORMALISERS = (100.0, 1.6, 2.3, 1.8, 2.8, 100.0)
@@ -197,3 +223,91 @@ def equivariance_loss(
     target = rotate_points(mu_ref.detach(), k)
     d2 = (mu_rot - target).pow(2).sum(-1).mean(-1)  # (B, N)
     return _masked_mean(d2, present_rot & present_ref)
+
+
+@dataclass
+class Batch:
+    """A training batch on the device: images in [0, 1], masks, target and its region."""
+
+    img_t: torch.Tensor
+    img_u: torch.Tensor
+    masks_t: torch.Tensor | None
+    masks_u: torch.Tensor | None
+    target: torch.Tensor
+    region: torch.Tensor | None
+
+
+def compute_losses(
+    model: BKinD,
+    batch: Batch,
+    cfg: DiscoverConfig,
+    epoch: int,
+    step: int,
+    vgg: VGGPerceptual | None,
+) -> dict[str, torch.Tensor]:
+    """All loss terms of one step (``loss`` is their weighted sum).
+
+    ``model`` may be wrapped in DistributedDataParallel: the pair goes through the wrapper (so
+    its gradients are reduced over ranks), the rotated copies through the module itself, in
+    the same autograd graph.
+    """
+    net = model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
+    recon, kp_t, kp_u = model(batch.img_t, batch.img_u, batch.masks_t, batch.masks_u)
+    rec = reconstruction_loss(
+        recon, batch.target, batch.region, vgg, cfg.grad_weight, cfg.change_weight
+    )
+    zero = rec.new_zeros(())
+    sep, eq = zero, zero
+    if epoch >= cfg.curriculum_epoch:
+        # Each keypoint term is a mean over the present agents: (value, count) pairs.
+        seps: list[tuple[torch.Tensor, torch.Tensor]] = []
+        eqs: list[tuple[torch.Tensor, torch.Tensor]] = []
+        if cfg.separation_weight:
+            sigma = cfg.separation_sigma
+            seps = [
+                (separation_loss(kp.mu, kp.present, sigma), kp.present.sum()) for kp in (kp_t, kp_u)
+            ]
+        if cfg.equivariance_weight:
+            ks = np.random.default_rng([cfg.seed, step, 0x0707]).choice(
+                [1, 2, 3], size=cfg.equivariance_rotations, replace=False
+            )
+            for k in ks.tolist():
+                masks = None if batch.masks_t is None else rotate_images(batch.masks_t, k)
+                _, kp_r = net.keypoints(rotate_images(batch.img_t, k), masks)
+                eqs.append(
+                    (
+                        equivariance_loss(kp_r.mu, kp_t.mu, k, kp_r.present, kp_t.present),
+                        (kp_r.present & kp_t.present).sum(),
+                    )
+                )
+        shares = _rank_shares([c for _, c in seps + eqs])
+        if shares is not None:
+            seps = [(v * w, c) for (v, c), w in zip(seps, shares[: len(seps)], strict=True)]
+            eqs = [(v * w, c) for (v, c), w in zip(eqs, shares[len(seps) :], strict=True)]
+        if seps:
+            sep = 0.5 * (seps[0][0] + seps[1][0])
+        if eqs:
+            eq = torch.stack([v for v, _ in eqs]).mean()
+    loss = rec + cfg.separation_weight * sep + cfg.equivariance_weight * eq
+    return {"loss": loss, "reconstruction": rec, "separation": sep, "equivariance": eq}
+
+
+def _rank_shares(counts: list[torch.Tensor]) -> list[torch.Tensor] | None:
+    """Weights that turn this rank's means over present agents into shares of global means.
+
+    A rank's mean over its ``c`` present agents, times ``G c / C`` (``C`` present agents over
+    all G ranks), averaged over the ranks as DistributedDataParallel averages gradients, is
+    the mean over all ``C``: the objective of one process with the whole batch, even when the
+    ranks see different numbers of agents. ``None`` in a single process.
+    """
+    import torch.distributed as dist
+
+    if not counts or not (dist.is_available() and dist.is_initialized()):
+        return None
+    world = dist.get_world_size()
+    if world == 1:
+        return None
+    local = torch.stack([c.float() for c in counts])
+    total = local.clone()
+    dist.all_reduce(total)
+    return list(world * local / total.clamp(min=1.0))

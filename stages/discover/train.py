@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 import torch
 import torch.nn.functional as F
@@ -56,14 +55,12 @@ from stages.discover.ddp import (
     wrap_model,
 )
 from stages.discover.losses import (
+    Batch,
     VGGPerceptual,
+    compute_losses,
     cs_target,
     dilate,
-    equivariance_loss,
-    reconstruction_loss,
     resolve_recon_loss,
-    rotate_images,
-    separation_loss,
 )
 from stages.discover.model import BKinD
 
@@ -111,18 +108,6 @@ def learning_rate(cfg: DiscoverConfig, step: int, total: int) -> float:
         t = (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps)
         return lr * 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
     return lr
-
-
-@dataclass
-class Batch:
-    """A training batch on the device: images in [0, 1], masks, target and its region."""
-
-    img_t: torch.Tensor
-    img_u: torch.Tensor
-    masks_t: torch.Tensor | None
-    masks_u: torch.Tensor | None
-    target: torch.Tensor
-    region: torch.Tensor | None
 
 
 def agent_boxes(masks: torch.Tensor) -> torch.Tensor:
@@ -175,82 +160,6 @@ def prepare_batch(
     return Batch(
         img_t, img_u, all_t if per_agent else None, all_u if per_agent else None, target, region
     )
-
-
-def compute_losses(
-    model: BKinD,
-    batch: Batch,
-    cfg: DiscoverConfig,
-    epoch: int,
-    step: int,
-    vgg: VGGPerceptual | None,
-) -> dict[str, torch.Tensor]:
-    """All loss terms of one step (``loss`` is their weighted sum).
-
-    ``model`` may be wrapped in DistributedDataParallel: the pair goes through the wrapper (so
-    its gradients are reduced over ranks), the rotated copies through the module itself, in
-    the same autograd graph.
-    """
-    net = model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
-    recon, kp_t, kp_u = model(batch.img_t, batch.img_u, batch.masks_t, batch.masks_u)
-    rec = reconstruction_loss(
-        recon, batch.target, batch.region, vgg, cfg.grad_weight, cfg.change_weight
-    )
-    zero = rec.new_zeros(())
-    sep, eq = zero, zero
-    if epoch >= cfg.curriculum_epoch:
-        # Each keypoint term is a mean over the present agents: (value, count) pairs.
-        seps: list[tuple[torch.Tensor, torch.Tensor]] = []
-        eqs: list[tuple[torch.Tensor, torch.Tensor]] = []
-        if cfg.separation_weight:
-            sigma = cfg.separation_sigma
-            seps = [
-                (separation_loss(kp.mu, kp.present, sigma), kp.present.sum()) for kp in (kp_t, kp_u)
-            ]
-        if cfg.equivariance_weight:
-            ks = np.random.default_rng([cfg.seed, step, 0x0707]).choice(
-                [1, 2, 3], size=cfg.equivariance_rotations, replace=False
-            )
-            for k in ks.tolist():
-                masks = None if batch.masks_t is None else rotate_images(batch.masks_t, k)
-                _, kp_r = net.keypoints(rotate_images(batch.img_t, k), masks)
-                eqs.append(
-                    (
-                        equivariance_loss(kp_r.mu, kp_t.mu, k, kp_r.present, kp_t.present),
-                        (kp_r.present & kp_t.present).sum(),
-                    )
-                )
-        shares = _rank_shares([c for _, c in seps + eqs])
-        if shares is not None:
-            seps = [(v * w, c) for (v, c), w in zip(seps, shares[: len(seps)], strict=True)]
-            eqs = [(v * w, c) for (v, c), w in zip(eqs, shares[len(seps) :], strict=True)]
-        if seps:
-            sep = 0.5 * (seps[0][0] + seps[1][0])
-        if eqs:
-            eq = torch.stack([v for v, _ in eqs]).mean()
-    loss = rec + cfg.separation_weight * sep + cfg.equivariance_weight * eq
-    return {"loss": loss, "reconstruction": rec, "separation": sep, "equivariance": eq}
-
-
-def _rank_shares(counts: list[torch.Tensor]) -> list[torch.Tensor] | None:
-    """Weights that turn this rank's means over present agents into shares of global means.
-
-    A rank's mean over its ``c`` present agents, times ``G c / C`` (``C`` present agents over
-    all G ranks), averaged over the ranks as DistributedDataParallel averages gradients, is
-    the mean over all ``C``: the objective of one process with the whole batch, even when the
-    ranks see different numbers of agents. ``None`` in a single process.
-    """
-    import torch.distributed as dist
-
-    if not counts or not (dist.is_available() and dist.is_initialized()):
-        return None
-    world = dist.get_world_size()
-    if world == 1:
-        return None
-    local = torch.stack([c.float() for c in counts])
-    total = local.clone()
-    dist.all_reduce(total)
-    return list(world * local / total.clamp(min=1.0))
 
 
 def build_model(mcfg: dict[str, Any], device: str) -> BKinD:
