@@ -1,15 +1,19 @@
-"""The trainer: Adam on frame pairs, checkpoints, exact resume, history and per-epoch pictures.
+"""The training loop: Adam on frame pairs, exact resume, history and per-epoch pictures.
+
+:func:`train` builds the model (:func:`build_model`), resumes from a checkpoint when one fits,
+and runs the steps: each batch is moved to the device with its masks, reconstruction target and
+target region (:func:`prepare_batch`), the loss is computed, and the optimiser steps at
+:func:`learning_rate`. The loss terms and their weighting are in :mod:`stages.discover.losses`,
+the checkpoint and ``model.pt`` formats in :mod:`stages.discover.checkpoint`, and the
+multi-process parts in :mod:`stages.discover.ddp`.
 
 Reproducibility: the model is initialised from ``seed``; the pair order of an epoch, each
 sample's augmentation and each step's rotation depend only on (seed, epoch, position / step);
 dropout draws from torch's global generator, whose state is checkpointed. A run resumed from a
 checkpoint therefore takes the same steps as an uninterrupted one (bitwise on CPU).
 
-Checkpoints (``<out_dir>/checkpoints/last.pt``) and ``model.pt`` are in
-:mod:`stages.discover.checkpoint`.
-
 Under ``torchrun`` every rank runs :func:`train` on its share of every global batch and rank 0
-alone writes into ``out_dir``; the DistributedDataParallel parts are in :mod:`stages.discover.ddp`.
+alone writes into ``out_dir`` (see :mod:`stages.discover.ddp`).
 """
 
 from __future__ import annotations
@@ -22,12 +26,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pipeline.distributed import barrier, dist_info, init_process_group
+from pipeline.distributed import DistInfo, barrier, dist_info, init_process_group
 from pipeline.progress import progress
 from pipeline.store import ArtifactError
 from stages.discover import HISTORY_COLUMNS, DiscoverConfig
@@ -205,8 +210,6 @@ def train(
     Under torchrun (``WORLD_SIZE`` > 1) every rank calls this function; see the module
     docstring. Only rank 0 writes into ``out_dir``.
     """
-    from stages.discover import plots as plotting
-
     world = dist_info()
     local_batch = local_batch_size(cfg.batch_size, world.world_size)
     if world.enabled:
@@ -229,32 +232,11 @@ def train(
     scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)
     vgg = VGGPerceptual(vgg_path).to(device) if vgg_path is not None else None
 
-    step, elapsed, rows = 0, 0.0, []
-    if not resume and ckpt_path.is_file():
-        log.info("training afresh (--force): not resuming from %s", ckpt_path)
-    elif ckpt_path.is_file():
-        try:
-            ck = load_checkpoint(ckpt_path)
-        except ArtifactError as exc:
-            raise ArtifactError(f"{exc}; `bkind run --force` trains afresh") from exc
-        if resumable(ck, key):
-            step, elapsed, rows = restore(ck, net, opt, scaler, device)
-            log.info("resuming from %s at step %d of %d", ckpt_path, step, total)
-        else:
-            log.info("ignoring checkpoint %s: written for other settings or data", ckpt_path)
+    step, elapsed, rows = _resume(ckpt_path, key, resume, net, opt, scaler, device, total)
     model: nn.Module = net
     if world.enabled:
         # Every rank has loaded the same state (DDP also broadcasts rank 0's parameters).
         model = wrap_model(net, world.local_rank, device)
-
-    def checkpoint() -> None:
-        if main:
-            save_checkpoint(
-                ckpt_path,
-                checkpoint_state(key, mcfg, net, opt, scaler, device, step, elapsed, rows),
-            )
-        # No rank goes on (and possibly stops) before the checkpoint of this step is on disk.
-        barrier()
 
     plots = plots and main
     if step == 0 and plots:  # a fresh run: pictures of an earlier run would be misleading
@@ -266,43 +248,14 @@ def train(
     while step < total:
         epoch, start = divmod(step, spe)
         order = epoch_order(n_pairs, spe * cfg.batch_size, cfg.seed, epoch)
-        sampler = (
-            RankSampler(order, epoch, start, cfg.batch_size, world.rank, world.world_size)
-            if world.enabled
-            else EpochSampler(order, epoch, start * cfg.batch_size)
-        )
-        loader = torch.utils.data.DataLoader(
-            dataset,
-            batch_size=local_batch,
-            sampler=sampler,
-            num_workers=cfg.workers,
-            pin_memory=device == "cuda",
-            # A private generator: creating the iterator must not draw from the global one.
-            generator=torch.Generator().manual_seed(cfg.seed + epoch),
-        )
+        loader = _epoch_loader(dataset, order, epoch, start, cfg, world, local_batch, device)
         for raw in progress(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", total=spe - start):
             t0 = time.perf_counter()
-            for g in opt.param_groups:
-                g["lr"] = learning_rate(cfg, step, total)
             batch = prepare_batch(raw, cfg, data, device)
-            with torch.autocast(
-                device_type="cuda", dtype=dtype or torch.float32, enabled=dtype is not None
-            ):
-                terms = compute_losses(model, batch, cfg, epoch, step, vgg)
-            values = global_values(terms, world.world_size)
-            # Every rank sees the same global loss, so all of them stop together.
-            if not math.isfinite(values["loss"]):
-                raise FloatingPointError(
-                    f"discover: loss is {values['loss']} at step {step + 1} (epoch {epoch + 1}); "
-                    "lower lr or use precision: fp32"
-                )
-            opt.zero_grad(set_to_none=True)
-            scaler.scale(terms["loss"]).backward()
-            scaler.step(opt)
-            scaler.update()
+            values = _optimizer_step(
+                model, opt, scaler, batch, cfg, device, dtype, vgg, epoch, step, total, world
+            )
             step += 1
-            if device == "cuda":
-                torch.cuda.synchronize()
             elapsed += time.perf_counter() - t0
             rows.append(
                 {
@@ -315,20 +268,15 @@ def train(
             )
             end_of_epoch = step % spe == 0
             if end_of_epoch or (cfg.checkpoint_every and step % cfg.checkpoint_every == 0):
-                checkpoint()
-            if end_of_epoch and plots:
-                hist = pd.DataFrame(rows, columns=list(HISTORY_COLUMNS))
-                plotting.loss_curve(hist, out_dir / "loss.png")
-                overlays.append(
-                    plotting.training_overlay(
-                        net,
-                        data,
-                        cfg,
-                        device,
-                        out_dir / "overlays" / f"epoch_{epoch + 1:03d}.png",
-                        epoch + 1,
+                if main:
+                    save_checkpoint(
+                        ckpt_path,
+                        checkpoint_state(key, mcfg, net, opt, scaler, device, step, elapsed, rows),
                     )
-                )
+                # No rank goes on (and possibly stops) before this step's checkpoint is on disk.
+                barrier()
+            if end_of_epoch and plots:
+                overlays.append(_epoch_pictures(rows, net, data, cfg, device, out_dir, epoch))
             if on_step is not None:
                 on_step(step, values)
     if not rows:
@@ -353,3 +301,119 @@ def train(
     }
     net.eval()
     return TrainResult(net, mcfg, history, info, overlays)
+
+
+def _resume(
+    ckpt_path: Path,
+    key: str,
+    resume: bool,
+    net: nn.Module,
+    opt: torch.optim.Optimizer,
+    scaler: torch.amp.GradScaler,
+    device: str,
+    total: int,
+) -> tuple[int, float, list[dict[str, float]]]:
+    """The steps taken, training seconds and history rows to start from (0, 0, none: afresh).
+
+    Loads ``ckpt_path`` into ``net``, ``opt``, ``scaler`` and torch's generators when ``resume``
+    and the checkpoint's ``key`` matches.
+    """
+    if not resume and ckpt_path.is_file():
+        log.info("training afresh (--force): not resuming from %s", ckpt_path)
+    elif ckpt_path.is_file():
+        try:
+            ck = load_checkpoint(ckpt_path)
+        except ArtifactError as exc:
+            raise ArtifactError(f"{exc}; `bkind run --force` trains afresh") from exc
+        if resumable(ck, key):
+            step, elapsed, rows = restore(ck, net, opt, scaler, device)
+            log.info("resuming from %s at step %d of %d", ckpt_path, step, total)
+            return step, elapsed, rows
+        log.info("ignoring checkpoint %s: written for other settings or data", ckpt_path)
+    return 0, 0.0, []
+
+
+def _epoch_loader(
+    dataset: PairDataset,
+    order: np.ndarray,
+    epoch: int,
+    start: int,
+    cfg: DiscoverConfig,
+    world: DistInfo,
+    local_batch: int,
+    device: str,
+) -> torch.utils.data.DataLoader:
+    """The batches of ``epoch`` from its step ``start`` on (this rank's share under torchrun)."""
+    sampler = (
+        RankSampler(order, epoch, start, cfg.batch_size, world.rank, world.world_size)
+        if world.enabled
+        else EpochSampler(order, epoch, start * cfg.batch_size)
+    )
+    return torch.utils.data.DataLoader(
+        dataset,
+        batch_size=local_batch,
+        sampler=sampler,
+        num_workers=cfg.workers,
+        pin_memory=device == "cuda",
+        # A private generator: creating the iterator must not draw from the global one.
+        generator=torch.Generator().manual_seed(cfg.seed + epoch),
+    )
+
+
+def _optimizer_step(
+    model: nn.Module,
+    opt: torch.optim.Optimizer,
+    scaler: torch.amp.GradScaler,
+    batch: Batch,
+    cfg: DiscoverConfig,
+    device: str,
+    dtype: torch.dtype | None,
+    vgg: VGGPerceptual | None,
+    epoch: int,
+    step: int,
+    total: int,
+    world: DistInfo,
+) -> dict[str, float]:
+    """One Adam step at (0-based) ``step``; returns the global batch's loss terms.
+
+    Raises ``FloatingPointError`` (before the step) when the loss is not finite.
+    """
+    for g in opt.param_groups:
+        g["lr"] = learning_rate(cfg, step, total)
+    with torch.autocast(
+        device_type="cuda", dtype=dtype or torch.float32, enabled=dtype is not None
+    ):
+        terms = compute_losses(model, batch, cfg, epoch, step, vgg)
+    values = global_values(terms, world.world_size)
+    # Every rank sees the same global loss, so all of them stop together.
+    if not math.isfinite(values["loss"]):
+        raise FloatingPointError(
+            f"discover: loss is {values['loss']} at step {step + 1} (epoch {epoch + 1}); "
+            "lower lr or use precision: fp32"
+        )
+    opt.zero_grad(set_to_none=True)
+    scaler.scale(terms["loss"]).backward()
+    scaler.step(opt)
+    scaler.update()
+    if device == "cuda":
+        torch.cuda.synchronize()  # the step's wall time includes the GPU's work
+    return values
+
+
+def _epoch_pictures(
+    rows: list[dict[str, float]],
+    net: nn.Module,
+    data: TrainingData,
+    cfg: DiscoverConfig,
+    device: str,
+    out_dir: Path,
+    epoch: int,
+) -> Path:
+    """Write ``loss.png`` (the history so far) and the overlay of ``epoch``; returns the latter."""
+    from stages.discover import plots as plotting
+
+    hist = pd.DataFrame(rows, columns=list(HISTORY_COLUMNS))
+    plotting.loss_curve(hist, out_dir / "loss.png")
+    return plotting.training_overlay(
+        net, data, cfg, device, out_dir / "overlays" / f"epoch_{epoch + 1:03d}.png", epoch + 1
+    )
