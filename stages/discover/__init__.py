@@ -1,10 +1,11 @@
 """Keypoint discovery stage: the self-supervised B-KinD-multi model (and the B-KinD baseline).
 
 This module is the light declaration (no torch import): the config dataclass
-:class:`DiscoverConfig` and the stage :data:`STAGE`. The model is in :mod:`.model`, the losses in
-:mod:`.losses`, the training data in :mod:`.data`, the trainer in :mod:`.train`, the stage
-function in :mod:`.run` and the stable inference API (used by the heatmaps stage) in
-:mod:`.inference`.
+:class:`DiscoverConfig` and the stage :data:`STAGE`. The model is in :mod:`.model`, the losses
+and their assembly into one step's loss in :mod:`.losses`, the training data in :mod:`.data`, the
+training loop in :mod:`.train`, its checkpoints and ``model.pt`` in :mod:`.checkpoint`, its
+multi-process (torchrun) parts in :mod:`.ddp`, the stage function in :mod:`.run` and the stable
+inference API (used by the heatmaps stage) in :mod:`.inference`.
 
 Artifacts (in ``<workdir>/discover/``):
 
