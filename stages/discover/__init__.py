@@ -1,10 +1,11 @@
 """Keypoint discovery stage: the self-supervised B-KinD-multi model (and the B-KinD baseline).
 
 This module is the light declaration (no torch import): the config dataclass
-:class:`DiscoverConfig` and the stage :data:`STAGE`. The model is in :mod:`.model`, the losses in
-:mod:`.losses`, the training data in :mod:`.data`, the trainer in :mod:`.train`, the stage
-function in :mod:`.run` and the stable inference API (used by the heatmaps stage) in
-:mod:`.inference`.
+:class:`DiscoverConfig` and the stage :data:`STAGE`. The model is in :mod:`.model`, the losses
+and their assembly into one step's loss in :mod:`.losses`, the training data in :mod:`.data`, the
+training loop in :mod:`.train`, its checkpoints and ``model.pt`` in :mod:`.checkpoint`, its
+multi-process (torchrun) parts in :mod:`.ddp`, the stage function in :mod:`.run` and the stable
+inference API (used by the heatmaps stage) in :mod:`.inference`.
 
 Artifacts (in ``<workdir>/discover/``):
 
@@ -48,6 +49,8 @@ HISTORY_SCHEMA = pa.schema(
 )
 """``history.parquet``: one row per optimiser step (``step`` from 1, ``epoch`` from 0, the
 weighted ``loss`` and its unweighted terms, the learning rate, and cumulative training seconds)."""
+HISTORY_COLUMNS = tuple(HISTORY_SCHEMA.names)
+"""The history's columns in order: the keys of a training step's row."""
 
 # Fields that change how training is carried out but not its result: a checkpoint written
 # under different values of these can still be resumed.
@@ -393,5 +396,5 @@ STAGE = Stage(
     videos=_train_videos,
     inputs=_inputs,
     description="self-supervised keypoint discovery (B-KinD-multi; masking: none = B-KinD)",
-    distributed=True,  # torchrun: DistributedDataParallel, rank 0 writes (stages.discover.train)
+    distributed=True,  # torchrun: DistributedDataParallel, rank 0 writes (stages.discover.ddp)
 )

@@ -1,35 +1,25 @@
-"""The trainer: Adam on frame pairs, checkpoints, exact resume, history and per-epoch pictures.
+"""The training loop: Adam on frame pairs, exact resume, history and per-epoch pictures.
+
+:func:`train` builds the model (:func:`build_model`), resumes from a checkpoint when one fits,
+and runs the steps: each batch is moved to the device with its masks, reconstruction target and
+target region (:func:`prepare_batch`), the loss is computed, and the optimiser steps at
+:func:`learning_rate`. The loss terms and their weighting are in :mod:`stages.discover.losses`,
+the checkpoint and ``model.pt`` formats in :mod:`stages.discover.checkpoint`, and the
+multi-process parts in :mod:`stages.discover.ddp`.
 
 Reproducibility: the model is initialised from ``seed``; the pair order of an epoch, each
 sample's augmentation and each step's rotation depend only on (seed, epoch, position / step);
 dropout draws from torch's global generator, whose state is checkpointed. A run resumed from a
 checkpoint therefore takes the same steps as an uninterrupted one (bitwise on CPU).
 
-Checkpoints (``<out_dir>/checkpoints/last.pt``) hold only tensors and plain containers and load
-with ``torch.load(..., weights_only=True)``. One is resumed only when its key (the config less
-:data:`stages.discover.NON_MATH_FIELDS`, and less ``epochs`` under a constant learning rate, plus
-the data fingerprint) matches.
-
-Several processes (``torchrun --nproc_per_node G -m pipeline run PROJECT.yaml --stage discover``,
-keyed on ``RANK``, ``LOCAL_RANK`` and ``WORLD_SIZE``): every rank builds the same model from the
-same seed, converts its BatchNorm layers to synchronised ones (:func:`sync_batchnorm`: the batch
-statistics are those of the global batch, as in one process) and is wrapped in
-DistributedDataParallel. The global batch is ``batch_size`` whatever G is: every step takes the
-same ``batch_size`` positions of the epoch's pair order as a single process would, and rank r
-trains on its r-th contiguous share of ``batch_size / G`` of them (:class:`RankSampler`), with
-the augmentation of each position unchanged. The logged losses are the means over ranks (the
-global batch's loss). Rank 0 alone writes checkpoints, pictures and the history; every rank
-waits for a checkpoint to be on disk before going on, and on resume every rank loads the same
-checkpoint. Every rank keeps the same torch random state (dropout masks repeat across ranks),
-so the one state that rank 0 checkpoints resumes every rank exactly.
+Under ``torchrun`` every rank runs :func:`train` on its share of every global batch and rank 0
+alone writes into ``out_dir`` (see :mod:`stages.discover.ddp`).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
-import pickle
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,10 +32,19 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pipeline.distributed import barrier, dist_info, init_process_group
+from pipeline.distributed import DistInfo, barrier, dist_info, init_process_group
 from pipeline.progress import progress
-from pipeline.store import ArtifactError, atomic_path, canonical_json, hash_text
-from stages.discover import NON_MATH_FIELDS, DiscoverConfig
+from pipeline.store import ArtifactError
+from stages.discover import HISTORY_COLUMNS, DiscoverConfig
+from stages.discover.checkpoint import (
+    checkpoint_state,
+    json_config,
+    load_checkpoint,
+    restore,
+    resumable,
+    resume_key,
+    save_checkpoint,
+)
 from stages.discover.data import (
     EpochSampler,
     PairDataset,
@@ -53,32 +52,24 @@ from stages.discover.data import (
     agent_masks,
     epoch_order,
 )
+from stages.discover.ddp import (
+    RankSampler,
+    global_values,
+    local_batch_size,
+    sync_batchnorm,
+    wrap_model,
+)
 from stages.discover.losses import (
+    Batch,
     VGGPerceptual,
+    compute_losses,
     cs_target,
     dilate,
-    equivariance_loss,
-    reconstruction_loss,
     resolve_recon_loss,
-    rotate_images,
-    separation_loss,
 )
 from stages.discover.model import BKinD
 
 log = logging.getLogger(__name__)
-
-CHECKPOINT_FORMAT = "bkind-discover-checkpoint/1"
-MODEL_FORMAT = "bkind-discover-model/1"
-HISTORY_COLUMNS = (
-    "step",
-    "epoch",
-    "loss",
-    "reconstruction",
-    "separation",
-    "equivariance",
-    "lr",
-    "seconds",
-)
 
 
 @dataclass
@@ -104,22 +95,6 @@ def model_config(cfg: DiscoverConfig, data: TrainingData, recon: str) -> dict[st
     return d
 
 
-def json_config(cfg: DiscoverConfig) -> dict[str, Any]:
-    """The config as plain JSON types (tuples become lists)."""
-    d = dataclasses.asdict(cfg)
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
-
-
-def resume_key(cfg: DiscoverConfig, fingerprint: str) -> str:
-    """Hash of everything that determines the training trajectory."""
-    d = json_config(cfg)
-    for k in NON_MATH_FIELDS:
-        d.pop(k, None)
-    if cfg.schedule == "constant":
-        d.pop("epochs")  # more epochs under a constant rate simply continue the same run
-    return hash_text(canonical_json([d, fingerprint]))
-
-
 def amp_dtype(precision: str, device: str) -> torch.dtype | None:
     """Autocast dtype for ``precision`` on ``device`` (``None``: full fp32)."""
     if device != "cuda" or precision == "fp32":
@@ -127,127 +102,6 @@ def amp_dtype(precision: str, device: str) -> torch.dtype | None:
     if precision == "auto":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
     return {"bf16": torch.bfloat16, "fp16": torch.float16}[precision]
-
-
-def local_batch_size(batch_size: int, world_size: int) -> int:
-    """Pairs per rank and step when ``world_size`` ranks share a global batch of ``batch_size``.
-
-    Raises ``ValueError`` when the global batch does not split evenly.
-    """
-    if batch_size % world_size:
-        raise ValueError(
-            f"stages.discover.batch_size: {batch_size} does not split over WORLD_SIZE={world_size} "
-            f"processes; the global batch must be a multiple of the number of processes "
-            f"(e.g. {world_size * max(1, batch_size // world_size)})"
-        )
-    return batch_size // world_size
-
-
-class RankSampler(EpochSampler):
-    """:class:`EpochSampler` keys of one rank: its share of every global batch.
-
-    Step s of the epoch takes positions ``s * batch .. s * batch + batch - 1`` of the epoch's
-    order, as in one process; rank r gets the r-th contiguous ``batch / world`` of them.
-    """
-
-    def __init__(
-        self, order: np.ndarray, epoch: int, start_step: int, batch: int, rank: int, world: int
-    ):
-        super().__init__(order, epoch, start_step * batch)
-        self.batch, self.local = batch, batch // world
-        self.offset = rank * self.local
-
-    def __iter__(self):
-        for base in range(self.start, len(self.order), self.batch):
-            for pos in range(base + self.offset, base + self.offset + self.local):
-                yield (self.epoch, pos, int(self.order[pos]))
-
-    def __len__(self) -> int:
-        return (len(self.order) - self.start) // self.batch * self.local
-
-
-class _AllReduceSum(torch.autograd.Function):
-    """Sum over ranks whose gradient is the sum of every rank's upstream gradient."""
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        import torch.distributed as dist
-
-        out = x.clone()
-        dist.all_reduce(out)
-        return out
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        import torch.distributed as dist
-
-        grad = grad.contiguous().clone()
-        dist.all_reduce(grad)
-        return grad
-
-
-class GlobalBatchNorm2d(nn.BatchNorm2d):
-    """BatchNorm2d whose training statistics are those of the global batch over all ranks.
-
-    ``torch.nn.SyncBatchNorm`` does this on GPUs only; this version runs on any device and
-    backend (gloo on CPUs). The statistics are exact two-pass ones (mean, then the mean squared
-    deviation from it), summed over ranks by a differentiable all-reduce, so the gradients flow
-    through the other ranks' share of the statistics as well.
-    Outside training, or without a process group, it is a plain BatchNorm2d.
-    """
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        import torch.distributed as dist
-
-        if not (self.training and dist.is_available() and dist.is_initialized()):
-            return super().forward(x)
-        all_reduce = _AllReduceSum.apply
-        c = x.shape[1]
-        count = x.new_tensor([x.numel() // c])
-        total = all_reduce(torch.cat([x.sum((0, 2, 3)), count]))
-        n = total[c]
-        mean = total[:c] / n
-        centred = x - mean.view(1, c, 1, 1)
-        var = all_reduce(centred.pow(2).sum((0, 2, 3))) / n
-        if self.track_running_stats and self.running_mean is not None:
-            with torch.no_grad():
-                self.num_batches_tracked.add_(1)
-                f = (
-                    1.0 / float(self.num_batches_tracked)
-                    if self.momentum is None
-                    else self.momentum
-                )
-                unbiased = var * n / (n - 1).clamp(min=1)
-                self.running_mean.mul_(1 - f).add_(mean.detach(), alpha=f)
-                self.running_var.mul_(1 - f).add_(unbiased.detach(), alpha=f)
-        y = centred * torch.rsqrt(var + self.eps).view(1, c, 1, 1)
-        if self.affine:
-            y = y * self.weight.view(1, c, 1, 1) + self.bias.view(1, c, 1, 1)
-        return y
-
-
-def sync_batchnorm(module: nn.Module, device: str) -> nn.Module:
-    """Replace every BatchNorm2d by a synchronised one (weights and running statistics kept).
-
-    ``torch.nn.SyncBatchNorm`` on CUDA, :class:`GlobalBatchNorm2d` elsewhere. The state-dict
-    keys do not change, so checkpoints and ``model.pt`` load into a plain model.
-    """
-    if device == "cuda":
-        return nn.SyncBatchNorm.convert_sync_batchnorm(module)
-    if type(module) is nn.BatchNorm2d:
-        new = GlobalBatchNorm2d(
-            module.num_features,
-            module.eps,
-            module.momentum,
-            module.affine,
-            module.track_running_stats,
-        )
-        new.load_state_dict(module.state_dict())
-        new.train(module.training)
-        return new
-    for name, child in module.named_children():
-        module.add_module(name, sync_batchnorm(child, device))
-    return module
 
 
 def learning_rate(cfg: DiscoverConfig, step: int, total: int) -> float:
@@ -259,18 +113,6 @@ def learning_rate(cfg: DiscoverConfig, step: int, total: int) -> float:
         t = (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps)
         return lr * 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
     return lr
-
-
-@dataclass
-class Batch:
-    """A training batch on the device: images in [0, 1], masks, target and its region."""
-
-    img_t: torch.Tensor
-    img_u: torch.Tensor
-    masks_t: torch.Tensor | None
-    masks_u: torch.Tensor | None
-    target: torch.Tensor
-    region: torch.Tensor | None
 
 
 def agent_boxes(masks: torch.Tensor) -> torch.Tensor:
@@ -325,134 +167,12 @@ def prepare_batch(
     )
 
 
-def compute_losses(
-    model: BKinD,
-    batch: Batch,
-    cfg: DiscoverConfig,
-    epoch: int,
-    step: int,
-    vgg: VGGPerceptual | None,
-) -> dict[str, torch.Tensor]:
-    """All loss terms of one step (``loss`` is their weighted sum).
-
-    ``model`` may be wrapped in DistributedDataParallel: the pair goes through the wrapper (so
-    its gradients are reduced over ranks), the rotated copies through the module itself, in
-    the same autograd graph.
-    """
-    net = model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
-    recon, kp_t, kp_u = model(batch.img_t, batch.img_u, batch.masks_t, batch.masks_u)
-    rec = reconstruction_loss(
-        recon, batch.target, batch.region, vgg, cfg.grad_weight, cfg.change_weight
-    )
-    zero = rec.new_zeros(())
-    sep, eq = zero, zero
-    if epoch >= cfg.curriculum_epoch:
-        # Each keypoint term is a mean over the present agents: (value, count) pairs.
-        seps: list[tuple[torch.Tensor, torch.Tensor]] = []
-        eqs: list[tuple[torch.Tensor, torch.Tensor]] = []
-        if cfg.separation_weight:
-            sigma = cfg.separation_sigma
-            seps = [
-                (separation_loss(kp.mu, kp.present, sigma), kp.present.sum()) for kp in (kp_t, kp_u)
-            ]
-        if cfg.equivariance_weight:
-            ks = np.random.default_rng([cfg.seed, step, 0x0707]).choice(
-                [1, 2, 3], size=cfg.equivariance_rotations, replace=False
-            )
-            for k in ks.tolist():
-                masks = None if batch.masks_t is None else rotate_images(batch.masks_t, k)
-                _, kp_r = net.keypoints(rotate_images(batch.img_t, k), masks)
-                eqs.append(
-                    (
-                        equivariance_loss(kp_r.mu, kp_t.mu, k, kp_r.present, kp_t.present),
-                        (kp_r.present & kp_t.present).sum(),
-                    )
-                )
-        shares = _rank_shares([c for _, c in seps + eqs])
-        if shares is not None:
-            seps = [(v * w, c) for (v, c), w in zip(seps, shares[: len(seps)], strict=True)]
-            eqs = [(v * w, c) for (v, c), w in zip(eqs, shares[len(seps) :], strict=True)]
-        if seps:
-            sep = 0.5 * (seps[0][0] + seps[1][0])
-        if eqs:
-            eq = torch.stack([v for v, _ in eqs]).mean()
-    loss = rec + cfg.separation_weight * sep + cfg.equivariance_weight * eq
-    return {"loss": loss, "reconstruction": rec, "separation": sep, "equivariance": eq}
-
-
-def _rank_shares(counts: list[torch.Tensor]) -> list[torch.Tensor] | None:
-    """Weights that turn this rank's means over present agents into shares of global means.
-
-    A rank's mean over its ``c`` present agents, times ``G c / C`` (``C`` present agents over
-    all G ranks), averaged over the ranks as DistributedDataParallel averages gradients, is
-    the mean over all ``C``: the objective of one process with the whole batch, even when the
-    ranks see different numbers of agents. ``None`` in a single process.
-    """
-    import torch.distributed as dist
-
-    if not counts or not (dist.is_available() and dist.is_initialized()):
-        return None
-    world = dist.get_world_size()
-    if world == 1:
-        return None
-    local = torch.stack([c.float() for c in counts])
-    total = local.clone()
-    dist.all_reduce(total)
-    return list(world * local / total.clamp(min=1.0))
-
-
 def build_model(mcfg: dict[str, Any], device: str) -> BKinD:
     """A model for a resolved model config, on ``device`` (channels_last on CUDA when asked)."""
     model = BKinD(mcfg).to(device)
     if device == "cuda" and mcfg.get("channels_last", True):
         model = model.to(memory_format=torch.channels_last)
     return model
-
-
-def _rng_state(device: str) -> dict[str, Any]:
-    state: dict[str, Any] = {"torch": torch.get_rng_state()}
-    if device == "cuda":
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def _set_rng_state(state: dict[str, Any], device: str) -> None:
-    torch.set_rng_state(state["torch"])
-    if device == "cuda" and "cuda" in state:
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _history_tensors(rows: list[dict[str, float]]) -> dict[str, torch.Tensor]:
-    return {c: torch.tensor([r[c] for r in rows], dtype=torch.float64) for c in HISTORY_COLUMNS}
-
-
-def _history_rows(t: dict[str, torch.Tensor]) -> list[dict[str, float]]:
-    n = len(t["step"])
-    return [{c: t[c][i].item() for c in HISTORY_COLUMNS} for i in range(n)]
-
-
-def save_checkpoint(path: Path, obj: dict[str, Any]) -> None:
-    """``torch.save`` atomically."""
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
-
-
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Load a checkpoint with ``weights_only=True`` (a checkpoint cannot run code).
-
-    Raises
-    ------
-    ArtifactError
-        Naming the file, when it is not a readable checkpoint (truncated, overwritten, or
-        holding objects that ``weights_only`` refuses).
-    """
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError) as exc:
-        first_line = (str(exc).splitlines() or [""])[0]
-        raise ArtifactError(
-            f"{path}: not a readable checkpoint ({type(exc).__name__}: {first_line})"
-        ) from exc
 
 
 def train(
@@ -490,8 +210,6 @@ def train(
     Under torchrun (``WORLD_SIZE`` > 1) every rank calls this function; see the module
     docstring. Only rank 0 writes into ``out_dir``.
     """
-    from stages.discover import plots as plotting
-
     world = dist_info()
     local_batch = local_batch_size(cfg.batch_size, world.world_size)
     if world.enabled:
@@ -514,51 +232,11 @@ def train(
     scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)
     vgg = VGGPerceptual(vgg_path).to(device) if vgg_path is not None else None
 
-    step, elapsed, rows = 0, 0.0, []
-    if not resume and ckpt_path.is_file():
-        log.info("training afresh (--force): not resuming from %s", ckpt_path)
-    elif ckpt_path.is_file():
-        try:
-            ck = load_checkpoint(ckpt_path)
-        except ArtifactError as exc:
-            raise ArtifactError(f"{exc}; `bkind run --force` trains afresh") from exc
-        if isinstance(ck, dict) and ck.get("format") == CHECKPOINT_FORMAT and ck.get("key") == key:
-            net.load_state_dict(ck["model"])
-            opt.load_state_dict(ck["optimizer"])
-            if ck.get("scaler"):
-                scaler.load_state_dict(ck["scaler"])
-            _set_rng_state(ck["rng"], device)
-            step, elapsed = int(ck["step"]), float(ck["elapsed"])
-            rows = _history_rows(ck["history"])
-            log.info("resuming from %s at step %d of %d", ckpt_path, step, total)
-        else:
-            log.info("ignoring checkpoint %s: written for other settings or data", ckpt_path)
+    step, elapsed, rows = _resume(ckpt_path, key, resume, net, opt, scaler, device, total)
     model: nn.Module = net
     if world.enabled:
         # Every rank has loaded the same state (DDP also broadcasts rank 0's parameters).
-        model = nn.parallel.DistributedDataParallel(
-            net, device_ids=[world.local_rank] if device == "cuda" else None
-        )
-
-    def checkpoint() -> None:
-        if main:
-            save_checkpoint(
-                ckpt_path,
-                {
-                    "format": CHECKPOINT_FORMAT,
-                    "key": key,
-                    "model": net.state_dict(),
-                    "optimizer": opt.state_dict(),
-                    "scaler": scaler.state_dict() if scaler.is_enabled() else {},
-                    "rng": _rng_state(device),
-                    "step": step,
-                    "elapsed": elapsed,
-                    "history": _history_tensors(rows),
-                    "config": mcfg,
-                },
-            )
-        # No rank goes on (and possibly stops) before the checkpoint of this step is on disk.
-        barrier()
+        model = wrap_model(net, world.local_rank, device)
 
     plots = plots and main
     if step == 0 and plots:  # a fresh run: pictures of an earlier run would be misleading
@@ -570,43 +248,14 @@ def train(
     while step < total:
         epoch, start = divmod(step, spe)
         order = epoch_order(n_pairs, spe * cfg.batch_size, cfg.seed, epoch)
-        sampler = (
-            RankSampler(order, epoch, start, cfg.batch_size, world.rank, world.world_size)
-            if world.enabled
-            else EpochSampler(order, epoch, start * cfg.batch_size)
-        )
-        loader = torch.utils.data.DataLoader(
-            dataset,
-            batch_size=local_batch,
-            sampler=sampler,
-            num_workers=cfg.workers,
-            pin_memory=device == "cuda",
-            # A private generator: creating the iterator must not draw from the global one.
-            generator=torch.Generator().manual_seed(cfg.seed + epoch),
-        )
+        loader = _epoch_loader(dataset, order, epoch, start, cfg, world, local_batch, device)
         for raw in progress(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", total=spe - start):
             t0 = time.perf_counter()
-            for g in opt.param_groups:
-                g["lr"] = learning_rate(cfg, step, total)
             batch = prepare_batch(raw, cfg, data, device)
-            with torch.autocast(
-                device_type="cuda", dtype=dtype or torch.float32, enabled=dtype is not None
-            ):
-                terms = compute_losses(model, batch, cfg, epoch, step, vgg)
-            values = _global_values(terms, world.world_size)
-            # Every rank sees the same global loss, so all of them stop together.
-            if not math.isfinite(values["loss"]):
-                raise FloatingPointError(
-                    f"discover: loss is {values['loss']} at step {step + 1} (epoch {epoch + 1}); "
-                    "lower lr or use precision: fp32"
-                )
-            opt.zero_grad(set_to_none=True)
-            scaler.scale(terms["loss"]).backward()
-            scaler.step(opt)
-            scaler.update()
+            values = _optimizer_step(
+                model, opt, scaler, batch, cfg, device, dtype, vgg, epoch, step, total, world
+            )
             step += 1
-            if device == "cuda":
-                torch.cuda.synchronize()
             elapsed += time.perf_counter() - t0
             rows.append(
                 {
@@ -619,20 +268,15 @@ def train(
             )
             end_of_epoch = step % spe == 0
             if end_of_epoch or (cfg.checkpoint_every and step % cfg.checkpoint_every == 0):
-                checkpoint()
-            if end_of_epoch and plots:
-                hist = pd.DataFrame(rows, columns=list(HISTORY_COLUMNS))
-                plotting.loss_curve(hist, out_dir / "loss.png")
-                overlays.append(
-                    plotting.training_overlay(
-                        net,
-                        data,
-                        cfg,
-                        device,
-                        out_dir / "overlays" / f"epoch_{epoch + 1:03d}.png",
-                        epoch + 1,
+                if main:
+                    save_checkpoint(
+                        ckpt_path,
+                        checkpoint_state(key, mcfg, net, opt, scaler, device, step, elapsed, rows),
                     )
-                )
+                # No rank goes on (and possibly stops) before this step's checkpoint is on disk.
+                barrier()
+            if end_of_epoch and plots:
+                overlays.append(_epoch_pictures(rows, net, data, cfg, device, out_dir, epoch))
             if on_step is not None:
                 on_step(step, values)
     if not rows:
@@ -659,24 +303,117 @@ def train(
     return TrainResult(net, mcfg, history, info, overlays)
 
 
-def _global_values(terms: dict[str, torch.Tensor], world_size: int) -> dict[str, float]:
-    """The loss terms of the global batch: this rank's, averaged over ranks."""
-    names = list(terms)
-    local = torch.stack([terms[k].detach().float() for k in names])
-    if world_size > 1:
-        import torch.distributed as dist
+def _resume(
+    ckpt_path: Path,
+    key: str,
+    resume: bool,
+    net: nn.Module,
+    opt: torch.optim.Optimizer,
+    scaler: torch.amp.GradScaler,
+    device: str,
+    total: int,
+) -> tuple[int, float, list[dict[str, float]]]:
+    """The steps taken, training seconds and history rows to start from (0, 0, none: afresh).
 
-        dist.all_reduce(local)
-        local = local / world_size
-    return dict(zip(names, local.tolist(), strict=True))
+    Loads ``ckpt_path`` into ``net``, ``opt``, ``scaler`` and torch's generators when ``resume``
+    and the checkpoint's ``key`` matches.
+    """
+    if not resume and ckpt_path.is_file():
+        log.info("training afresh (--force): not resuming from %s", ckpt_path)
+    elif ckpt_path.is_file():
+        try:
+            ck = load_checkpoint(ckpt_path)
+        except ArtifactError as exc:
+            raise ArtifactError(f"{exc}; `bkind run --force` trains afresh") from exc
+        if resumable(ck, key):
+            step, elapsed, rows = restore(ck, net, opt, scaler, device)
+            log.info("resuming from %s at step %d of %d", ckpt_path, step, total)
+            return step, elapsed, rows
+        log.info("ignoring checkpoint %s: written for other settings or data", ckpt_path)
+    return 0, 0.0, []
 
 
-def model_file(result: TrainResult) -> dict[str, Any]:
-    """The content of ``model.pt``: weights, resolved config and training facts."""
-    state = {k: v.detach().cpu().contiguous() for k, v in result.model.state_dict().items()}
-    return {
-        "format": MODEL_FORMAT,
-        "model": state,
-        "config": result.model_config,
-        "meta": result.info,
-    }
+def _epoch_loader(
+    dataset: PairDataset,
+    order: np.ndarray,
+    epoch: int,
+    start: int,
+    cfg: DiscoverConfig,
+    world: DistInfo,
+    local_batch: int,
+    device: str,
+) -> torch.utils.data.DataLoader:
+    """The batches of ``epoch`` from its step ``start`` on (this rank's share under torchrun)."""
+    sampler = (
+        RankSampler(order, epoch, start, cfg.batch_size, world.rank, world.world_size)
+        if world.enabled
+        else EpochSampler(order, epoch, start * cfg.batch_size)
+    )
+    return torch.utils.data.DataLoader(
+        dataset,
+        batch_size=local_batch,
+        sampler=sampler,
+        num_workers=cfg.workers,
+        pin_memory=device == "cuda",
+        # A private generator: creating the iterator must not draw from the global one.
+        generator=torch.Generator().manual_seed(cfg.seed + epoch),
+    )
+
+
+def _optimizer_step(
+    model: nn.Module,
+    opt: torch.optim.Optimizer,
+    scaler: torch.amp.GradScaler,
+    batch: Batch,
+    cfg: DiscoverConfig,
+    device: str,
+    dtype: torch.dtype | None,
+    vgg: VGGPerceptual | None,
+    epoch: int,
+    step: int,
+    total: int,
+    world: DistInfo,
+) -> dict[str, float]:
+    """One Adam step at (0-based) ``step``; returns the global batch's loss terms.
+
+    Raises ``FloatingPointError`` (before the step) when the loss is not finite.
+    """
+    for g in opt.param_groups:
+        g["lr"] = learning_rate(cfg, step, total)
+    with torch.autocast(
+        device_type="cuda", dtype=dtype or torch.float32, enabled=dtype is not None
+    ):
+        terms = compute_losses(model, batch, cfg, epoch, step, vgg)
+    values = global_values(terms, world.world_size)
+    # Every rank sees the same global loss, so all of them stop together.
+    if not math.isfinite(values["loss"]):
+        raise FloatingPointError(
+            f"discover: loss is {values['loss']} at step {step + 1} (epoch {epoch + 1}); "
+            "lower lr or use precision: fp32"
+        )
+    opt.zero_grad(set_to_none=True)
+    scaler.scale(terms["loss"]).backward()
+    scaler.step(opt)
+    scaler.update()
+    if device == "cuda":
+        torch.cuda.synchronize()  # the step's wall time includes the GPU's work
+    return values
+
+
+def _epoch_pictures(
+    rows: list[dict[str, float]],
+    net: nn.Module,
+    data: TrainingData,
+    cfg: DiscoverConfig,
+    device: str,
+    out_dir: Path,
+    epoch: int,
+) -> Path:
+    """Write ``loss.png`` (the history so far) and the overlay of ``epoch``; returns the latter."""
+    from stages.discover import plots as plotting
+
+    hist = pd.DataFrame(rows, columns=list(HISTORY_COLUMNS))
+    plotting.loss_curve(hist, out_dir / "loss.png")
+    return plotting.training_overlay(
+        net, data, cfg, device, out_dir / "overlays" / f"epoch_{epoch + 1:03d}.png", epoch + 1
+    )
