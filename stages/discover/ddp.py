@@ -1,6 +1,6 @@
 """Training under ``torchrun``: the discovery stage's DistributedDataParallel plumbing.
 
-``torchrun --nproc_per_node G -m pipeline run PROJECT.yaml --stage discover`` starts G processes
+``torchrun --nproc_per_node G -m bkind run PROJECT.yaml --stage discover`` starts G processes
 (the framework side, reading ``RANK``, ``LOCAL_RANK`` and ``WORLD_SIZE`` and starting the process
 group, is :mod:`pipeline.distributed`). Every rank builds the same model from the same seed,
 converts its BatchNorm layers to synchronised ones (:func:`sync_batchnorm`: the batch

@@ -107,7 +107,14 @@ STAGE = Stage(
     artifacts=(Artifact("", HEATMAPS_SCHEMA),),
     run="stages.heatmaps.run:run",
     # The preprocessing and geometry of the discovery package decide the coordinates too.
-    code=("stages.heatmaps", "stages.discover.inference", "stages.discover.geometry"),
+    code=(
+        "stages.heatmaps",
+        # The discover stage's code that heatmaps runs: loading and applying the model.
+        "stages.discover.inference",
+        "stages.discover.geometry",
+        "stages.discover.checkpoint",
+        "stages.discover.model",
+    ),
     inputs=_inputs,
     description="keypoints, confidence and covariance for every frame, from the trained model",
 )
