@@ -106,10 +106,10 @@ STAGE = Stage(
     config=HeatmapsConfig,
     artifacts=(Artifact("", HEATMAPS_SCHEMA),),
     run="stages.heatmaps.run:run",
-    # The preprocessing and geometry of the discovery package decide the coordinates too.
+    # The discover stage's code that heatmaps runs (loading and applying the model, its
+    # preprocessing and geometry) decides the coordinates too.
     code=(
         "stages.heatmaps",
-        # The discover stage's code that heatmaps runs: loading and applying the model.
         "stages.discover.inference",
         "stages.discover.geometry",
         "stages.discover.checkpoint",
