@@ -38,7 +38,8 @@ class Artifact:
     extra_columns
         dtype every further column must have (``None``: no further columns allowed).
     filename
-        File name of a non-Parquet global artifact (``model.pt``, ``report.html``).
+        File name of a non-Parquet artifact: ``model.pt``, ``report.html`` for a global one;
+        for a per-video one a pattern with ``{video}`` (``"{video}.ethogram.png"``).
     optional
         The stage may legitimately not write it (e.g. a report section without ground truth).
     """
@@ -56,11 +57,11 @@ class Artifact:
 
     def file_name(self, video_id: str | None) -> str:
         """The file name of this artifact (for ``video_id`` when per-video)."""
+        if self.per_video and video_id is None:
+            raise ValueError(f"artifact {self.name!r} is per-video: a video id is needed")
         if self.filename is not None:
-            return self.filename
+            return self.filename.format(video=video_id) if self.per_video else self.filename
         if self.per_video:
-            if video_id is None:
-                raise ValueError(f"artifact {self.name!r} is per-video: a video id is needed")
             return f"{video_id}.{self.name}.parquet" if self.name else f"{video_id}.parquet"
         return f"{self.name}.parquet"
 
