@@ -27,11 +27,14 @@ from evaluation.metrics import OTHER
 
 @dataclass
 class Ethogram:
-    """Ground truth and prediction of one video over time (class indices per frame)."""
+    """Ground truth and prediction of one video over time (class indices per frame).
+
+    ``truth`` is ``None`` for a video without labels: its ethogram shows the prediction only.
+    """
 
     video_id: str
     frames: np.ndarray
-    truth: np.ndarray
+    truth: np.ndarray | None
     prediction: np.ndarray
 
 
@@ -56,7 +59,10 @@ class ReportData:
     confusion
         ``(C, C)`` counts, rows ground truth, columns prediction.
     ethograms
-        Test videos over time.
+        Labelled test videos over time.
+    prediction_ethograms
+        Video id -> PNG (:func:`ethogram_figure` of a prediction-only :class:`Ethogram`) of
+        each video without labels, already written beside the report by the caller.
     stills
         ``(caption, RGB uint8 image)`` pairs, already drawn by the caller.
     history
@@ -80,6 +86,7 @@ class ReportData:
     pr_curves: Mapping[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     confusion: np.ndarray | None = None
     ethograms: Sequence[Ethogram] = ()
+    prediction_ethograms: Mapping[str, bytes] = field(default_factory=dict)
     stills: Sequence[tuple[str, np.ndarray]] = ()
     history: pd.DataFrame | None = None
     comparison: Mapping[str, pd.DataFrame] = field(default_factory=dict)
@@ -199,7 +206,10 @@ def confusion_figure(matrix: np.ndarray, behaviours: Sequence[str]) -> bytes:
 
 
 def ethogram_figure(ethograms: Sequence[Ethogram], behaviours: Sequence[str]) -> bytes:
-    """Per video two bars over time: ground truth and prediction, coloured by behaviour."""
+    """Per video two bars over time, ground truth and prediction, coloured by behaviour.
+
+    A video without ground truth (``truth`` None) has the prediction bar only.
+    """
     from matplotlib.colors import ListedColormap
     from matplotlib.figure import Figure
     from matplotlib.patches import Patch
@@ -211,8 +221,9 @@ def ethogram_figure(ethograms: Sequence[Ethogram], behaviours: Sequence[str]) ->
     fig = Figure(figsize=(9, 0.9 + 0.8 * len(ethograms)))
     axes = fig.subplots(len(ethograms), 1, squeeze=False)[:, 0]
     for ax, eth in zip(axes, ethograms, strict=True):
-        img = np.stack([eth.truth, eth.prediction]).astype(float)
-        extent = (float(eth.frames[0]), float(eth.frames[-1]) + 1, 1.5, -0.5)
+        rows = [eth.prediction] if eth.truth is None else [eth.truth, eth.prediction]
+        img = np.stack(rows).astype(float)
+        extent = (float(eth.frames[0]), float(eth.frames[-1]) + 1, len(rows) - 0.5, -0.5)
         ax.imshow(
             img,
             aspect="auto",
@@ -222,7 +233,8 @@ def ethogram_figure(ethograms: Sequence[Ethogram], behaviours: Sequence[str]) ->
             vmax=len(behaviours) - 0.5,
             extent=extent,
         )
-        ax.set_yticks([0, 1], ["truth", "predicted"], fontsize=8)
+        names = ["predicted"] if eth.truth is None else ["truth", "predicted"]
+        ax.set_yticks(range(len(rows)), names, fontsize=8)
         ax.set_title(str(eth.video_id), fontsize=9, loc="left")
     axes[-1].set_xlabel("frame")
     fig.legend(
@@ -366,6 +378,26 @@ def comparison_table(results: Mapping[str, pd.DataFrame]) -> str:
     return _table(header, rows)
 
 
+MAX_PREDICTION_ETHOGRAMS = 20
+"""Prediction-only ethograms shown in the report; the rest are only beside it."""
+
+
+def _prediction_ethograms_section(data: ReportData, seed_note: str) -> str:
+    shown = list(data.prediction_ethograms.items())[:MAX_PREDICTION_ETHOGRAMS]
+    more = len(data.prediction_ethograms) - len(shown)
+    text = (
+        f"<h3>Ethograms of videos without labels: prediction{seed_note}</h3>"
+        f"<p>Hard predictions: {_e(data.decision)}. Each picture is also "
+        "<code>&lt;video&gt;.ethogram.png</code> beside this report"
+        + (f"; {more} more videos are only there" if more > 0 else "")
+        + ".</p>"
+    )
+    return text + "".join(
+        f"<figure>{_img(png, f'ethogram of {vid}')}<figcaption>{_e(vid)}</figcaption></figure>"
+        for vid, png in shown
+    )
+
+
 _STYLE = """
 body{font-family:system-ui,sans-serif;margin:2em auto;max-width:1100px;color:#222}
 table{border-collapse:collapse;margin:0.5em 0 1.5em}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
@@ -409,6 +441,8 @@ def render_report(data: ReportData) -> tuple[str, dict[str, bytes]]:
             f"<h3>Ethogram: ground truth against prediction{seed_note}</h3>"
             + _img(figures["ethogram"], "ethogram")
         )
+    if data.prediction_ethograms:
+        parts.append(_prediction_ethograms_section(data, seed_note))
     if m is not None and _regression_names(m):
         parts.append(
             "<h2>Keypoint regression</h2><p>Linear regression without bias from each input set "

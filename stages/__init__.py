@@ -12,6 +12,7 @@ from stages.discover import STAGE as DISCOVER
 from stages.evaluate import STAGE as EVALUATE
 from stages.features import STAGE as FEATURES
 from stages.heatmaps import STAGE as HEATMAPS
+from stages.predict import STAGE as PREDICT
 from stages.segment import STAGE as SEGMENT
 
-STAGES: list[Stage] = [SEGMENT, DISCOVER, HEATMAPS, FEATURES, CLASSIFY, EVALUATE]
+STAGES: list[Stage] = [SEGMENT, DISCOVER, HEATMAPS, FEATURES, CLASSIFY, PREDICT, EVALUATE]

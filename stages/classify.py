@@ -1,30 +1,29 @@
-"""The ``classify`` stage: a behaviour classifier, trained on the train split.
+"""The ``classify`` stage: behaviour classifiers, trained on the labelled train videos.
 
-A global stage. It reads the ``features`` table of every video and the behaviour labels of
-the videos that have them (project inputs), trains a classifier on the labelled train videos
-once per seed, and predicts every frame of every video. ``classifier: conv1d`` (the default)
-is the CalMS21 1D-conv baseline (:class:`~classifiers.conv1d.Conv1DClassifier`), as in the
-papers' protocol; ``classifier: gbm`` is gradient-boosted trees on windowed features
-(:class:`~classifiers.gbm.GBMClassifier`), which often wins on small projects.
+A global stage that only trains. It reads the ``features`` table and the behaviour labels of
+every train video with labels (no other video: adding or relabelling a test video leaves it
+fresh) and trains one classifier per seed. ``classifier: conv1d`` (the default) is the
+CalMS21 1D-conv baseline (:class:`~classifiers.conv1d.Conv1DClassifier`), as in the papers'
+protocol; ``classifier: gbm`` is gradient-boosted trees on windowed features
+(:class:`~classifiers.gbm.GBMClassifier`), which often wins on small projects. The
+per-video ``predict`` stage (:mod:`stages.predict`) applies the saved classifiers to every
+video, so a new video is predicted without retraining.
 
 Outputs (``<workdir>/classify/``):
 
-* ``<video>.parquet``: video_id, frame int32, seed int32 and one float32 probability column
-  per behaviour (named after the behaviour; ``other`` included), one row per frame and seed;
+* ``models.pt``: ``{"behaviours", "features", "classifier", "models": {seed: state}}`` (the
+  classifier's ``state()``, plus ``thresholds`` with a validation share), enough to apply
+  the classifiers to new videos; it loads with ``torch.load(..., weights_only=True)``;
 * ``history.parquet``: seed, epoch, loss (mean train cross-entropy), val_loss (on the
   validation share; NaN without one), best (the epoch whose weights were kept), seconds;
 * ``thresholds.parquet``: seed, behaviour, threshold, validation_f1: per-behaviour decision
   thresholds chosen on the validation share (no rows without one)
   (:func:`classifiers.validation.choose_thresholds`), which ``evaluate`` applies for the F1,
-  the bouts and the ethogram;
-* ``models.pt``: ``{"behaviours", "features", "classifier", "models": {seed: state}}`` (the
-  classifier's ``state()``), enough to apply the classifiers to new videos; it loads with
-  ``torch.load(..., weights_only=True)``.
+  the bouts and the ethogram.
 
-The behaviours are the names in all label files (train and test) plus ``other``, sorted with
-``other`` last; a behaviour with no train frame is warned about (the classifier cannot learn
-it). Predictions on train videos are written for completeness but never scored as test
-results (``evaluate`` scores the test split only).
+The behaviours are the names in the train videos' label files plus ``other``, sorted with
+``other`` last. A behaviour that only a test video's labels name is not one the classifier
+can predict: ``evaluate`` scores it with probability 0 and says so in the report.
 """
 
 from __future__ import annotations
@@ -44,11 +43,8 @@ from pipeline.stage import Artifact, Stage
 logger = logging.getLogger(__name__)
 
 RESERVED = ("video_id", "frame", "seed")
-"""Columns of the classify table that are not behaviour probabilities."""
+"""Columns of the predict table (:mod:`stages.predict`) that are not behaviour probabilities."""
 
-CLASSIFY_SCHEMA = pa.schema(
-    [("video_id", pa.string()), ("frame", pa.int32()), ("seed", pa.int32())]
-)
 HISTORY_SCHEMA = pa.schema(
     [
         ("seed", pa.int32()),
@@ -189,13 +185,17 @@ def _inputs(project: Project, video: VideoSpec) -> list[Path]:
     return [video.labels] if video.labels is not None else []
 
 
+def train_videos(project: Project) -> list[VideoSpec]:
+    """The videos classify reads: the train videos with labels, in project order."""
+    return [v for v in project.split("train") if v.labels is not None]
+
+
 STAGE = Stage(
     name="classify",
     upstream=("features",),
     per_video=False,
     config=ClassifyConfig,
     artifacts=(
-        Artifact("", CLASSIFY_SCHEMA, per_video=True, extra_columns=pa.float32()),
         Artifact("history", HISTORY_SCHEMA, per_video=False),
         Artifact("thresholds", THRESHOLDS_SCHEMA, per_video=False),
         Artifact("models", None, per_video=False, filename="models.pt"),
@@ -210,8 +210,10 @@ STAGE = Stage(
         "classifiers.validation",
         "evaluation.metrics",
     ),
+    videos=train_videos,
     inputs=_inputs,
-    description="behaviour classifier (1D-conv or boosted trees): per-frame probabilities",
+    description="behaviour classifiers (1D-conv or boosted trees), trained on the labelled "
+    "train videos",
 )
 
 
@@ -307,8 +309,51 @@ def _trainer(cfg: ClassifyConfig):
     return fit_conv1d, conv.window
 
 
+@dataclass
+class VideoFeatures:
+    """One video's feature matrix as the classifiers see it (see :func:`read_features`).
+
+    Attributes
+    ----------
+    columns
+        The feature columns, in table order.
+    full
+        Every frame number from the first to the last feature row.
+    values
+        ``(len(full), len(columns))`` float32, NaN rows where the features table has a gap.
+    rows
+        Row of ``values`` of each features-table row (``frames - frames[0]``).
+    frames
+        The features table's frame numbers, sorted: the rows a prediction table has.
+    source
+        The features file, for messages.
+    """
+
+    columns: list[str]
+    full: np.ndarray
+    values: np.ndarray
+    rows: np.ndarray
+    frames: np.ndarray
+    source: str
+
+
+def read_features(ctx, video: VideoSpec, selection: str | tuple[str, ...]) -> VideoFeatures:
+    """The features of ``video`` from the upstream ``features`` stage, for training or predicting.
+
+    The columns are filtered by ``selection`` (:func:`feature_columns`) and the frames made
+    contiguous (:func:`_contiguous`), so ``classify`` and ``predict`` see exactly the same
+    matrix of a video.
+    """
+    source = str(ctx.upstream_path("features", "", video.id))
+    df = ctx.read_frame("features", "", video.id).sort_values("frame")
+    columns = feature_columns(list(df.columns), selection, source)
+    frames = df["frame"].to_numpy(np.int64)
+    full, values, rows = _contiguous(frames, df[columns].to_numpy(np.float32), source)
+    return VideoFeatures(columns, full, values, rows, frames, source)
+
+
 def run(ctx) -> None:
-    """Train one classifier per seed on the train videos and predict every video."""
+    """Train one classifier per seed on the labelled train videos; save them in ``models.pt``."""
     import pandas as pd
     import torch
 
@@ -319,49 +364,43 @@ def run(ctx) -> None:
     fit, guard = _trainer(cfg)
     if not cfg.seeds:
         raise BkindError(f"{ctx.project.path}: stages.classify.seeds: give at least one seed")
-
-    videos, columns = [], None
-    for v in ctx.videos:
-        source = str(ctx.upstream_path("features", "", v.id))
-        df = ctx.read_frame("features", "", v.id).sort_values("frame")
-        cols = feature_columns(list(df.columns), cfg.features, source)
-        if columns is None:
-            columns = cols
-        elif cols != columns:
-            diff = sorted(set(cols) ^ set(columns))
-            raise BkindError(f"{source}: feature columns differ from the other videos': {diff[:5]}")
-        frames = df["frame"].to_numpy(np.int64)
-        full, values, rows = _contiguous(frames, df[columns].to_numpy(np.float32), source)
-        videos.append((v, full, values, rows, frames, read_labels(v)))
-
-    names = [n for *_, labels in videos if labels is not None for n in labels["behavior"]]
-    behaviours = behaviour_vocabulary(names)
-    clash = sorted(set(behaviours) & set(RESERVED))
-    if clash:
-        raise BkindError(f"behaviour names {clash} are reserved column names of the classify table")
-
-    train_x, train_y, train_index = [], [], []
-    for i, (v, full, values, rows, _, labels) in enumerate(videos):
-        if v.split != "train":
-            continue
-        if labels is None:
+    for v in ctx.project.split("train"):
+        if v.labels is None:
             logger.warning("train video %s has no labels; it is not used for training", v.id)
-            continue
-        y = labels_to_targets(
-            labels, full, behaviours, multilabel=cfg.multilabel, source=str(v.labels)
-        )
-        if not cfg.multilabel and len(rows) < len(full):
-            gap = np.ones(len(full), bool)
-            gap[rows] = False
-            y[gap] = -1  # frames without features are not trained on
-        train_x.append(values)
-        train_y.append(y)
-        train_index.append(i)
-    if not train_x:
+    if not ctx.videos:
         raise BkindError(
             f"{ctx.project.path}: classify needs labels for at least one train video "
             "(videos[].labels)"
         )
+
+    videos, columns = [], None
+    for v in ctx.videos:
+        feats = read_features(ctx, v, cfg.features)
+        if columns is None:
+            columns = feats.columns
+        elif feats.columns != columns:
+            diff = sorted(set(feats.columns) ^ set(columns))
+            raise BkindError(
+                f"{feats.source}: feature columns differ from the other videos': {diff[:5]}"
+            )
+        videos.append((v, feats, read_labels(v)))
+
+    behaviours = behaviour_vocabulary(n for *_, labels in videos for n in labels["behavior"])
+    clash = sorted(set(behaviours) & set(RESERVED))
+    if clash:
+        raise BkindError(f"behaviour names {clash} are reserved column names of the predict table")
+
+    train_x, train_y = [], []
+    for v, feats, labels in videos:
+        y = labels_to_targets(
+            labels, feats.full, behaviours, multilabel=cfg.multilabel, source=str(v.labels)
+        )
+        if not cfg.multilabel and len(feats.rows) < len(feats.full):
+            gap = np.ones(len(feats.full), bool)
+            gap[feats.rows] = False
+            y[gap] = -1  # frames without features are not trained on
+        train_x.append(feats.values)
+        train_y.append(y)
     counts = (
         np.concatenate(train_y).sum(axis=0)
         if cfg.multilabel
@@ -383,7 +422,6 @@ def run(ctx) -> None:
 
     from classifiers.validation import choose_thresholds, split_validation
 
-    preds: list[list[np.ndarray]] = [[] for _ in videos]
     history, models, thresholds = [], {}, []
     other = behaviours.index(OTHER) if OTHER in behaviours else None
     for seed in cfg.seeds:
@@ -396,13 +434,13 @@ def run(ctx) -> None:
         clf = fit(train_x, fit_y, len(behaviours), int(seed), ctx.device, val)
         history.extend(clf.history)
         models[int(seed)] = clf.state()
-        probs = clf.predict_proba([values for _, _, values, *_ in videos], device=ctx.device)
-        for i, p in enumerate(probs):
-            preds[i].append(p[videos[i][3]])
         if val is not None:
+            # Thresholds are chosen on the held-out frames' predictions (the train videos
+            # only; each video is predicted on its own, so this is what predict writes).
+            probs = clf.predict_proba(train_x, device=ctx.device)
             held = [v >= 0 for v in val]
             y_val = np.concatenate([v[h] for v, h in zip(val, held, strict=True)])
-            p_val = np.concatenate([probs[j][h] for j, h in zip(train_index, held, strict=True)])
+            p_val = np.concatenate([p[h] for p, h in zip(probs, held, strict=True)])
             cut, f1 = choose_thresholds(y_val, p_val, other)
             models[int(seed)]["thresholds"] = cut.tolist()
             thresholds += [
@@ -414,18 +452,6 @@ def run(ctx) -> None:
                 len(y_val),
                 {b: round(float(cut[c]), 3) for c, b in enumerate(behaviours) if c != other},
             )
-
-    for i, (v, _, _, _, frames, _) in enumerate(videos):
-        n = len(frames)
-        table = {
-            "video_id": pa.array([v.id] * (n * len(cfg.seeds)), pa.string()),
-            "frame": pa.array(np.tile(frames, len(cfg.seeds)).astype(np.int32)),
-            "seed": pa.array(np.repeat(np.asarray(cfg.seeds, np.int32), n)),
-        }
-        stacked = np.concatenate(preds[i]).astype(np.float32)
-        for c, b in enumerate(behaviours):
-            table[b] = pa.array(stacked[:, c])
-        ctx.write_table("", pa.table(table), v.id)
 
     ctx.write_table("history", pd.DataFrame(history))
     # Always written (empty without a validation share), so no earlier run's thresholds linger.

@@ -4,7 +4,10 @@ A global stage. What it scores depends on what the project provides:
 
 * **behaviour classification** (test videos with ``labels``): per-behaviour AP and F1, MAP and
   macro F1 per seed and their mean +- std over seeds (:mod:`evaluation.metrics`), computed
-  over all frames of all labelled test videos together;
+  over all frames of all labelled test videos together, from the ``predict`` stage's
+  probabilities. A behaviour that a test video's labels name but no train video's do has no
+  probability column (the classifier never saw it): it is scored with probability 0 and the
+  report says so;
 * **keypoint regression** (train *and* test videos with ``keypoints_gt``): the bias-free
   linear regression of :mod:`evaluation.regression` from four input sets, each fitted on the
   train videos' frames and scored on the test videos' frames:
@@ -21,8 +24,10 @@ value; see :func:`evaluation.metrics.score_seeds` and
 ``report.html`` (self-contained), ``figures/<name>.png``, and ``bouts.parquet`` /
 ``bouts.csv`` (video_id, behaviour, start, stop (one past the last frame), mean_probability:
 the bouts of every video's post-processed predictions of the first seed, as BORIS and SimBA
-users import them; empty without predictions). Bout-level scores (``bout_F1`` per behaviour
-and ``bout_F1_macro``, with mean and std over seeds; :mod:`evaluation.bouts`) are rows of
+users import them; empty without predictions), and ``<video>.ethogram.png`` for every video
+without labels: its predicted behaviours over time (first seed, the same decision as the F1
+and the bouts), also shown in the report. Bout-level scores (``bout_F1`` per behaviour and
+``bout_F1_macro``, with mean and std over seeds; :mod:`evaluation.bouts`) are rows of
 ``metrics.parquet``.
 """
 
@@ -121,13 +126,13 @@ def _needs(config: EvaluateConfig, project: Project) -> tuple[str, ...]:
     if config.keypoints:
         ups += ("heatmaps", "discover")
     if any(v.labels is not None for v in project.videos):
-        ups += ("classify",)
+        ups += ("classify", "predict")
     return ups
 
 
 STAGE = Stage(
     name="evaluate",
-    upstream=("segment", "heatmaps", "discover", "classify"),
+    upstream=("segment", "heatmaps", "discover", "classify", "predict"),
     per_video=False,
     config=EvaluateConfig,
     artifacts=(
@@ -135,6 +140,7 @@ STAGE = Stage(
         Artifact("report", None, per_video=False, filename="report.html"),
         Artifact("bouts", BOUTS_SCHEMA, per_video=False),
         Artifact("bouts_csv", None, per_video=False, filename="bouts.csv"),
+        Artifact("ethogram", None, filename="{video}.ethogram.png", optional=True),
     ),
     run="stages.evaluate:run",
     code=(
@@ -147,35 +153,87 @@ STAGE = Stage(
     ),
     inputs=_inputs,
     needs=_needs,
-    description="MAP / F1 of the classifier, keypoint-regression %-MSE, HTML report",
+    description="MAP / F1 of the classifier, keypoint-regression %-MSE, bouts, ethograms, "
+    "HTML report",
 )
 
 AGENT_COLORS = ((230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180))
 
 
-def _thresholds(ctx, behaviours: list[str]) -> dict[int, object]:
-    """seed -> per-behaviour thresholds chosen by classify on its validation share (or {})."""
+def _thresholds(ctx, trained: list[str], behaviours: list[str]) -> dict[int, object]:
+    """seed -> per-behaviour thresholds chosen by classify on its validation share (or {}).
+
+    ``trained`` are the classifier's behaviours, ``behaviours`` the scored ones (the trained
+    ones plus any that only test labels name, which keep 0.5: their probability is 0, so they
+    are never chosen).
+    """
     import numpy as np
 
     df = ctx.read_frame("classify", "thresholds")
     out = {}
     for seed, g in df.groupby("seed"):
         by_name = dict(zip(g["behaviour"], g["threshold"], strict=True))
-        if set(by_name) != set(behaviours):
+        if set(by_name) != set(trained):
             raise BkindError(
                 f"{ctx.upstream_path('classify', 'thresholds')}: behaviours differ from the "
-                "classify tables' (re-run classify)"
+                "predict tables' (re-run classify)"
             )
-        out[int(seed)] = np.array([by_name[b] for b in behaviours])
+        out[int(seed)] = np.array([by_name.get(b, 0.5) for b in behaviours])
+    return out
+
+
+def _test_labels(ctx) -> dict[str, object]:
+    """The labels of every labelled test video (video id -> labels frame)."""
+    from stages.classify import read_labels
+
+    return {v.id: read_labels(v) for v in ctx.videos if v.split == "test" and v.labels is not None}
+
+
+def _vocabulary(trained: list[str], labels: dict, notes: list[str]) -> list[str]:
+    """The scored behaviours: the classifier's, plus those only the test labels name.
+
+    Such a behaviour never had a train label, so the classifier has no probability for it;
+    it is scored with probability 0 (its AP is then its share of the test frames) and the
+    report says so, rather than silently dropping its frames.
+    """
+    from evaluation.metrics import behaviour_vocabulary
+
+    names = {str(b) for df in labels.values() for b in df["behavior"]}
+    unseen = sorted(names - set(trained))
+    for b in unseen:
+        notes.append(
+            f"behaviour {b!r} has no train label: the classifier cannot predict it (its "
+            "probability is 0 in every score)"
+        )
+    return behaviour_vocabulary([*trained, *unseen]) if unseen else list(trained)
+
+
+def _write_prediction_ethograms(ctx, ethograms, behaviours) -> dict[str, bytes]:
+    """``<video>.ethogram.png`` of each video without labels; video id -> PNG bytes.
+
+    A video that has labels now loses the prediction-only picture of an earlier run (its
+    ethogram against the truth is in the report).
+    """
+    from evaluation.report import ethogram_figure
+    from pipeline.store import atomic_write_bytes
+
+    for v in ctx.videos:
+        if v.labels is not None:
+            ctx.path("ethogram", v.id).unlink(missing_ok=True)
+    out = {}
+    for eth in ethograms:
+        out[eth.video_id] = ethogram_figure([eth], behaviours)
+        ctx.record_file(atomic_write_bytes(ctx.path("ethogram", eth.video_id), out[eth.video_id]))
     return out
 
 
 def _classification(ctx, notes: list[str]):
     """Metric rows, figure data and bouts of the classifier's predictions.
 
-    Every video's predictions are post-processed (``smooth``; then, single-label, the
-    classify stage's validation thresholds and ``min_bout``) and cut into bouts; the labelled
-    test videos are scored.
+    Every video's predictions (the ``predict`` tables) are post-processed (``smooth``; then,
+    single-label, the classify stage's validation thresholds and ``min_bout``) and cut into
+    bouts; the labelled test videos are scored; every video without labels gets a
+    prediction-only ethogram.
     """
     import numpy as np
     import pandas as pd
@@ -193,40 +251,47 @@ def _classification(ctx, notes: list[str]):
     )
     from evaluation.report import Ethogram
     from pipeline.config import stage_config
-    from stages.classify import RESERVED, read_labels
+    from stages.classify import RESERVED
     from stages.classify import STAGE as CLASSIFY
 
     cfg = ctx.config
     multilabel = stage_config(ctx.project, CLASSIFY).multilabel
-    behaviours, seeds, thresholds, other = None, None, {}, None
+    test_labels = _test_labels(ctx)
+    trained, behaviours, seeds, thresholds, other = None, None, None, {}, None
     truth, probs, decisions, ethograms, bouts = [], {}, {}, [], []
+    unlabelled = []
     for v in ctx.videos:
-        df = ctx.read_frame("classify", "", v.id)
+        df = ctx.read_frame("predict", "", v.id)
         beh = [c for c in df.columns if c not in RESERVED]
         s = sorted(int(x) for x in df["seed"].unique())
-        if behaviours is None:
-            behaviours, seeds = beh, s
+        if trained is None:
+            trained, seeds = beh, s
+            behaviours = _vocabulary(trained, test_labels, notes)
             other = behaviours.index(OTHER) if OTHER in behaviours else None
-            thresholds = {} if multilabel else _thresholds(ctx, behaviours)
-        elif beh != behaviours or s != seeds:
+            thresholds = {} if multilabel else _thresholds(ctx, trained, behaviours)
+        elif beh != trained or s != seeds:
             raise BkindError(
-                f"{ctx.upstream_path('classify', '', v.id)}: behaviours or seeds differ from "
-                "the other videos' (re-run classify)"
+                f"{ctx.upstream_path('predict', '', v.id)}: behaviours or seeds differ from "
+                "the other videos' (re-run predict)"
             )
         by_seed = {k: g.sort_values("frame") for k, g in df.groupby("seed")}
         frames = by_seed[seeds[0]]["frame"].to_numpy()
         post, hard = {}, {}
         for k in seeds:
             if not np.array_equal(by_seed[k]["frame"].to_numpy(), frames):
-                raise BkindError(f"classify table of {v.id}: seeds cover different frames")
-            post[k] = smooth(by_seed[k][behaviours].to_numpy(np.float64), cfg.smooth)
+                raise BkindError(f"predict table of {v.id}: seeds cover different frames")
+            p = by_seed[k].reindex(columns=behaviours, fill_value=0.0)
+            post[k] = smooth(p.to_numpy(np.float64), cfg.smooth)
             if not multilabel:
                 hard[k] = drop_short_bouts(decide(post[k], thresholds.get(k), other), cfg.min_bout)
         if not multilabel:
             bouts.append(bouts_frame(v.id, frames, hard[seeds[0]], post[seeds[0]], behaviours))
+        pred = hard[seeds[0]] if not multilabel else post[seeds[0]].argmax(axis=1)
+        if v.labels is None:
+            unlabelled.append(Ethogram(v.id, frames, None, pred))
         if v.split != "test":
             continue
-        labels = read_labels(v)
+        labels = test_labels.get(v.id)
         if labels is None:
             notes.append(f"test video {v.id} has no labels: its predictions are not scored")
             continue
@@ -238,21 +303,30 @@ def _classification(ctx, notes: list[str]):
             probs.setdefault(k, []).append(post[k])
             if not multilabel:
                 decisions.setdefault(k, []).append(hard[k])
-        pred = hard[seeds[0]] if not multilabel else post[seeds[0]].argmax(axis=1)
         ethograms.append(Ethogram(v.id, frames, y.argmax(axis=1) if multilabel else y, pred))
+    figures: dict = {}
+    drawn = _write_prediction_ethograms(ctx, unlabelled, behaviours)
+    if drawn:
+        figures.update(
+            {
+                "prediction_ethograms": drawn,
+                "behaviours": behaviours,
+                "figure_seed": seeds[0],
+                "decision": _decision_text(cfg, bool(thresholds), multilabel),
+            }
+        )
     bouts_df = (
         pd.concat(bouts, ignore_index=True) if bouts else pd.DataFrame(columns=list(BOUT_COLUMNS))
     )
     if not truth:
         notes.append("no test video has labels: behaviour classification is not scored")
-        return [], {}, bouts_df
+        return [], figures, bouts_df
     y_all = np.concatenate(truth)
     p_all = {k: np.concatenate(p) for k, p in probs.items()}
     d_all = {k: np.concatenate(d) for k, d in decisions.items()} or None
     rows = score_seeds(
         y_all, p_all, behaviours, split="test", multilabel=multilabel, decisions=d_all
     )
-    figures: dict = {}
     if not multilabel:
         bout_rows, per_seed = [], {}
         for k in seeds:

@@ -191,6 +191,37 @@ def evaluate_with(root: Path, change: Callable[[pd.DataFrame], pd.DataFrame]) ->
     return lambda: run_stages(path, STAGES)
 
 
+def stage_file_id(root: Path, video_id: str) -> Callable:
+    """Loading a project with ``video_id`` against a global stage that also writes one file
+    per video (``<id>.parquet`` beside its own ``history.parquet``).
+
+    The product's stages have no such pair any more (classify's per-video tables became the
+    per-video predict stage's), so a stand-in stage declares it.
+    """
+    from dataclasses import dataclass as _dataclass
+
+    import pyarrow as pa
+
+    from pipeline.config import load_project
+    from pipeline.stage import Artifact, Stage
+
+    @_dataclass(frozen=True)
+    class NoConfig:
+        pass
+
+    table = pa.schema([("video_id", pa.string())])
+    tally = Stage(
+        "tally",
+        (),
+        False,
+        NoConfig,
+        (Artifact("", table), Artifact("history", table, per_video=False)),
+        run="tests.test_bad_inputs:no_such_function",
+    )
+    path = ids(root, video_id)
+    return lambda: load_project(path, [tally])
+
+
 def _past_the_end(df: pd.DataFrame) -> pd.DataFrame:
     last = df[df.frame == df.frame.max()]
     return pd.concat([df, last.assign(frame=last.frame + 1), last.assign(frame=last.frame + 2)])
@@ -255,9 +286,9 @@ CASES = [
     # 3. video ids: no collision with a stage's own files, none differing only in case
     Case(
         "video-id-of-a-stage-file",
-        lambda r: ["run", ids(r, "history")],
+        lambda r: stage_file_id(r, "history"),
         r"project\.yaml: videos\[0\]\.id: video id 'history' is not usable: its file "
-        r"classify/history\.parquet would be the stage's own history\.parquet",
+        r"tally/history\.parquet would be the stage's own history\.parquet",
     ),
     Case(
         "video-ids-differing-in-case",

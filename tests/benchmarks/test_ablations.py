@@ -69,7 +69,15 @@ def test_tables_run_from_shared_upstream_stages(project, tmp_path, capsys):
         assert math.isfinite(r["map_mean"]) and r["seeds"] == 2, r
     # the project's own settings run once: rows equal to them reuse the base run entirely
     base = by[("segmentation", "tracked")]
-    assert base["ran"] == ["classify", "discover", "evaluate", "features", "heatmaps", "segment"]
+    assert base["ran"] == [
+        "classify",
+        "discover",
+        "evaluate",
+        "features",
+        "heatmaps",
+        "predict",
+        "segment",
+    ]
     assert base["seconds"] > 0 and base["shared_seconds"] == 0
     for key in [("target", "structural difference"), ("image_size", "32 px")]:
         assert by[key]["workdir"] == base["workdir"] and by[key]["ran"] == base["ran"]
@@ -81,7 +89,7 @@ def test_tables_run_from_shared_upstream_stages(project, tmp_path, capsys):
         assert by[key]["shared_seconds"] > 0  # the base run's segment time
         assert by[key]["centroid"] == base["centroid"]  # the same masks
     for key in [("inputs", "pose"), ("inputs", "+conf"), ("inputs", "+cov")]:
-        assert set(by[key]["ran"]) == {"features", "classify", "evaluate"}, by[key]
+        assert set(by[key]["ran"]) == {"features", "classify", "predict", "evaluate"}, by[key]
         assert by[key]["pct_mse"] == base["pct_mse"]  # the same keypoints
     assert len({r["workdir"] for r in rows}) == 7
     out = capsys.readouterr().out

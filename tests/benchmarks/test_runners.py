@@ -52,7 +52,8 @@ STAGE_FILES = {
     "discover": ["model.pt", "history.parquet", "config.json"],
     "heatmaps": ["{video}.parquet"],
     "features": ["{video}.parquet"],
-    "classify": ["{video}.parquet", "history.parquet", "models.pt"],
+    "classify": ["history.parquet", "models.pt"],
+    "predict": ["{video}.parquet"],
     "evaluate": ["metrics.parquet", "report.html"],
 }
 

@@ -20,6 +20,7 @@ from evaluation.metrics import average_precision
 from pipeline.stage import Artifact, Stage
 from pipeline.store import read_table
 from stages.classify import STAGE as CLASSIFY
+from stages.predict import STAGE as PREDICT
 
 FEATURES_SCHEMA = pa.schema([("video_id", pa.string()), ("frame", pa.int32())])
 
@@ -141,12 +142,12 @@ def run_stages(path: Path, stages, check_inputs: bool = False) -> Runner:
 def test_classify_stage_writes_contract_tables(tmp_path):
     torch.set_num_threads(1)
     path = write_toy_project(tmp_path)
-    run_stages(path, [TOY_FEATURES, CLASSIFY])
+    run_stages(path, [TOY_FEATURES, CLASSIFY, PREDICT])
     out = tmp_path / "work" / "classify"
     behaviours = ["down", "up", "other"]
     tables = {}
     for vid in ("v0", "v1", "v2"):
-        t = read_table(out / f"{vid}.parquet", CLASSIFY.artifact("").spec)
+        t = read_table(tmp_path / "work" / "predict" / f"{vid}.parquet", PREDICT.artifact("").spec)
         assert t.column_names == ["video_id", "frame", "seed", *behaviours]
         assert t.schema.field("frame").type == pa.int32()
         assert t.schema.field("up").type == pa.float32()
@@ -223,10 +224,12 @@ def test_gbm_classifier_through_the_stage(tmp_path):
     from classifiers.gbm import GBMClassifier
 
     path = write_toy_project(tmp_path, classify=GBM)
-    run_stages(path, [TOY_FEATURES, CLASSIFY])
+    run_stages(path, [TOY_FEATURES, CLASSIFY, PREDICT])
     out = tmp_path / "work" / "classify"
     behaviours = ["down", "up", "other"]
-    df = read_table(out / "v2.parquet", CLASSIFY.artifact("").spec).to_pandas()
+    df = read_table(
+        tmp_path / "work" / "predict" / "v2.parquet", PREDICT.artifact("").spec
+    ).to_pandas()
     assert df.columns.tolist() == ["video_id", "frame", "seed", *behaviours]
     labels = pd.read_parquet(tmp_path / "labels" / "v2.parquet")
     truth = np.full(1200, 2)

@@ -18,6 +18,7 @@ from pipeline.stage import Artifact, Stage
 from pipeline.store import read_table
 from stages.classify import STAGE as CLASSIFY
 from stages.evaluate import STAGE as EVALUATE
+from stages.predict import STAGE as PREDICT
 from tests.stages.test_classify import SMALL, TOY_FEATURES, run_stages, write_toy_project
 
 N, SIZE = 400, (64, 48)
@@ -134,6 +135,7 @@ STAGES = [
     _stage("heatmaps", "fake_heatmaps", (Artifact("", HEAT),)),
     TOY_FEATURES,
     CLASSIFY,
+    PREDICT,
     EVALUATE,
 ]
 
