@@ -482,7 +482,9 @@ class Runner:
         """The units that a run would execute, each with the reason, in order.
 
         Statuses of downstream units assume the upstream units listed before them will
-        re-run, so a dry run reports everything a real run would do.
+        re-run, so a dry run reports everything a real run would do. A unit counts an
+        upstream unit only if it reads it: a global stage that reads the train videos is not
+        re-run because a test video's features will be computed.
         """
         names = self._selected(stage, from_, until)
         videos = list(self.project.videos)
@@ -491,7 +493,7 @@ class Runner:
         if shard is not None:
             videos = shard_videos(videos, shard)
         restricted = video is not None or shard is not None
-        will_run: set[str] = set()
+        will_run: set[tuple[str, str | None]] = set()
         plan = []
         for name in names:
             st = self.stages[name]
@@ -505,7 +507,12 @@ class Runner:
             for vid in self.units(st, videos):
                 status = self.status(st, vid)
                 forced = force or stage == name or from_ == name
-                upstream_runs = [u for u in self.active_upstream(st) if u in will_run]
+                covered = self.covered_videos(st, vid)
+                upstream_runs = [
+                    u
+                    for u in self.active_upstream(st)
+                    if any((u, uv) in will_run for uv in self.units(self.stages[u], covered))
+                ]
                 if forced:
                     reason = "forced"
                 elif status.state != "fresh":
@@ -515,7 +522,7 @@ class Runner:
                 else:
                     continue
                 plan.append((st, vid, reason))
-                will_run.add(name)
+                will_run.add((name, vid))
         return plan
 
     def _selected(self, stage: str | None, from_: str | None, until: str | None) -> list[str]:
