@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("bkind.commands.demo", "run every stage on an embedded synthetic dataset"),
     "synth": ("bkind.commands.synth", "write a synthetic multi-animal dataset with ground truth"),
     "run": ("bkind.commands.run", "run the stale stages of a project"),
+    "predict": ("bkind.commands.predict", "apply a trained project to a new video (no training)"),
     "status": ("bkind.commands.status", "show which stage x video artifacts are fresh"),
     "check": ("bkind.commands.check", "check a project's files and inputs without running"),
     "export": ("bkind.commands.export", "export discovered keypoints (DeepLabCut, SLEAP, video)"),
