@@ -222,11 +222,12 @@ def _report(project, vid: str) -> None:
     ethogram = work / "evaluate" / f"{vid}.ethogram.png"
     print(f"video {vid}:")
     print(f"  predictions  {work / 'predict' / f'{vid}.parquet'} (probabilities per frame, seed)")
-    print(
-        f"  bouts        {work / 'evaluate' / 'bouts.csv'} ({len(mine)} bouts: {counts or 'none'})"
-    )
+    n = f"{len(mine)} bout" + ("" if len(mine) == 1 else "s")
+    print(f"  bouts        {work / 'evaluate' / 'bouts.csv'} ({n}: {counts or 'none'})")
     if ethogram.is_file():
         print(f"  ethogram     {ethogram}")
-    else:
+    elif project.video(vid).split == "test":
         print("  ethogram     in the report (the video has labels: truth against prediction)")
+    else:
+        print("  ethogram     none (a labelled train video)")
     print(f"  report       {work / 'evaluate' / 'report.html'}")
