@@ -417,9 +417,10 @@ def _check_file_names(videos: list[VideoSpec], stages: typing.Sequence[Any], whe
     """Refuse a video id whose files would be (or overwrite) another file of a stage folder.
 
     Per-video artifacts (``<id>.parquet``, ``<id>.manifest.json``, ...) share each stage's
-    folder with the stage's own files (``history.parquet``, ``manifest.json``, ...): a video
-    called ``history`` would have its classify predictions overwritten by the stage's
-    history. Names are compared ignoring case, as case-insensitive disks do.
+    folder with the stage's own files (``history.parquet``, ``manifest.json``, ...): in a
+    global stage that writes both, a video called ``history`` would have its table
+    overwritten by the stage's history. Names are compared ignoring case, as
+    case-insensitive disks do.
     """
     for stage in stages:
         # file name (case folded) -> (video id or None for the stage itself, its description)

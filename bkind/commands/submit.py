@@ -24,7 +24,7 @@ log = logging.getLogger(__name__)
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("project", help="project YAML file")
     parser.add_argument(
-        "--stage", required=True, help="a per-video stage (segment, heatmaps, features)"
+        "--stage", required=True, help="a per-video stage (segment, heatmaps, features, predict)"
     )
     parser.add_argument("--shards", type=int, required=True, help="number of array tasks")
     parser.add_argument("--partition", help="SLURM partition")
