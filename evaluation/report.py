@@ -389,7 +389,7 @@ def _prediction_ethograms_section(data: ReportData, seed_note: str) -> str:
         f"<h3>Ethograms of videos without labels: prediction{seed_note}</h3>"
         f"<p>Hard predictions: {_e(data.decision)}. Each picture is also "
         "<code>&lt;video&gt;.ethogram.png</code> beside this report"
-        + (f"; {more} more videos are only there" if more > 0 else "")
+        + (f"; {more} more are only there" if more > 0 else "")
         + ".</p>"
     )
     return text + "".join(

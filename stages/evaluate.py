@@ -211,8 +211,8 @@ def _vocabulary(trained: list[str], labels: dict, notes: list[str]) -> list[str]
 def _write_prediction_ethograms(ctx, ethograms, behaviours) -> dict[str, bytes]:
     """``<video>.ethogram.png`` of each video without labels; video id -> PNG bytes.
 
-    A video that has labels now loses the prediction-only picture of an earlier run (its
-    ethogram against the truth is in the report).
+    A video that has labels now loses the prediction-only picture of an earlier run (a
+    labelled test video's ethogram, against the truth, is in the report).
     """
     from evaluation.report import ethogram_figure
     from pipeline.store import atomic_write_bytes

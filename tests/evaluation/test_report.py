@@ -87,3 +87,33 @@ def test_comparison_table_side_by_side(tmp_path):
     assert written[0].read_text().startswith("<!DOCTYPE html>")
     assert (tmp_path / "fig" / "confusion.png").read_bytes().startswith(PNG_MAGIC)
     assert "Comparison" in written[0].read_text()
+
+
+def test_prediction_only_ethograms_have_one_bar_and_a_section_of_their_own(monkeypatch):
+    import evaluation.report as report
+    from evaluation.report import ethogram_figure
+
+    behaviours = ["a", "b", "other"]
+    frames = np.arange(50)
+    eth = Ethogram("<new>", frames, None, np.where(frames < 20, 0, 2))
+    png = ethogram_figure([eth], behaviours)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    drawn = []
+    monkeypatch.setattr(report, "_png", lambda fig: drawn.append(fig) or b"")
+    ethogram_figure([eth, Ethogram("v", frames, eth.prediction, eth.prediction)], behaviours)
+    axes = drawn[0].axes
+    ticks = [[t.get_text() for t in ax.get_yticklabels()] for ax in axes]
+    assert ticks == [["predicted"], ["truth", "predicted"]]  # one bar without ground truth
+    assert axes[0].images[0].get_array().shape == (1, 50)
+
+    monkeypatch.setattr(report, "MAX_PREDICTION_ETHOGRAMS", 2)
+    data = ReportData(
+        prediction_ethograms={"<new>": png, "x": png, "y": png},
+        figure_seed=3,
+        decision="the most probable behaviour (argmax)",
+    )
+    page, figures = render_report(data)
+    assert "Ethograms of videos without labels: prediction (seed 3)" in page
+    assert "1 more are only there" in page and "&lt;new&gt;" in page and "<new>" not in page
+    assert len(re.findall(r'src="data:image/png;base64,', page)) == 2
+    assert not figures  # already written beside the report by the caller
