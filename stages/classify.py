@@ -204,6 +204,7 @@ STAGE = Stage(
     code=(
         "stages.classify",
         "classifiers.conv1d",
+        "classifiers.features",
         "classifiers.balance",
         "classifiers.params",
         "classifiers.gbm",
@@ -253,39 +254,6 @@ def read_labels(video: VideoSpec):
     ]
 
 
-def feature_columns(columns: list[str], selection: str | tuple[str, ...], source: str) -> list[str]:
-    """The feature columns of a features table, filtered by ``selection`` (see the config)."""
-    cols = [c for c in columns if c not in ("video_id", "frame")]
-    if selection != "all":
-        cols = [c for c in cols if c.startswith(tuple(selection))]
-        if not cols:
-            raise BkindError(f"{source}: no feature column starts with any of {list(selection)}")
-    if not cols:
-        raise BkindError(f"{source}: features table has no feature column")
-    return cols
-
-
-def _contiguous(frames: np.ndarray, values: np.ndarray, source: str):
-    """Rows on the full frame range ``min..max`` (NaN for gaps) and the rows that were given.
-
-    Windows are taken in row space, so a gap in the frame numbers would silently shift time.
-    """
-    if len(frames) == 0:
-        raise BkindError(f"{source}: features table has no rows")
-    if np.any(np.diff(frames) <= 0):
-        raise BkindError(f"{source}: duplicate frame numbers in the features table")
-    full = np.arange(frames[0], frames[-1] + 1)
-    if len(full) == len(frames):
-        return full, values, np.arange(len(frames))
-    logger.warning(
-        "%s: %d frames missing from the features; treated as NaN", source, len(full) - len(frames)
-    )
-    out = np.full((len(full), values.shape[1]), np.nan, dtype=np.float32)
-    rows = frames - frames[0]
-    out[rows] = values
-    return full, out, rows
-
-
 def _trainer(cfg: ClassifyConfig):
     """``fit(features, targets, n_classes, seed, device, validation)`` and the window guard."""
     if cfg.classifier == "gbm":
@@ -309,54 +277,12 @@ def _trainer(cfg: ClassifyConfig):
     return fit_conv1d, conv.window
 
 
-@dataclass
-class VideoFeatures:
-    """One video's feature matrix as the classifiers see it (see :func:`read_features`).
-
-    Attributes
-    ----------
-    columns
-        The feature columns, in table order.
-    full
-        Every frame number from the first to the last feature row.
-    values
-        ``(len(full), len(columns))`` float32, NaN rows where the features table has a gap.
-    rows
-        Row of ``values`` of each features-table row (``frames - frames[0]``).
-    frames
-        The features table's frame numbers, sorted: the rows a prediction table has.
-    source
-        The features file, for messages.
-    """
-
-    columns: list[str]
-    full: np.ndarray
-    values: np.ndarray
-    rows: np.ndarray
-    frames: np.ndarray
-    source: str
-
-
-def read_features(ctx, video: VideoSpec, selection: str | tuple[str, ...]) -> VideoFeatures:
-    """The features of ``video`` from the upstream ``features`` stage, for training or predicting.
-
-    The columns are filtered by ``selection`` (:func:`feature_columns`) and the frames made
-    contiguous (:func:`_contiguous`), so ``classify`` and ``predict`` see exactly the same
-    matrix of a video.
-    """
-    source = str(ctx.upstream_path("features", "", video.id))
-    df = ctx.read_frame("features", "", video.id).sort_values("frame")
-    columns = feature_columns(list(df.columns), selection, source)
-    frames = df["frame"].to_numpy(np.int64)
-    full, values, rows = _contiguous(frames, df[columns].to_numpy(np.float32), source)
-    return VideoFeatures(columns, full, values, rows, frames, source)
-
-
 def run(ctx) -> None:
     """Train one classifier per seed on the labelled train videos; save them in ``models.pt``."""
     import pandas as pd
     import torch
 
+    from classifiers.features import feature_matrix
     from evaluation.metrics import OTHER, behaviour_vocabulary, labels_to_targets
     from pipeline.store import atomic_path
 
@@ -375,7 +301,11 @@ def run(ctx) -> None:
 
     videos, columns = [], None
     for v in ctx.videos:
-        feats = read_features(ctx, v, cfg.features)
+        feats = feature_matrix(
+            ctx.read_frame("features", "", v.id),
+            cfg.features,
+            str(ctx.upstream_path("features", "", v.id)),
+        )
         if columns is None:
             columns = feats.columns
         elif feats.columns != columns:
@@ -465,6 +395,8 @@ def run(ctx) -> None:
             {
                 "behaviours": behaviours,
                 "features": columns,
+                # The column selection, so that predict selects a video's columns the same way.
+                "selection": cfg.features if cfg.features == "all" else list(cfg.features),
                 "classifier": cfg.classifier,
                 "models": models,
             },

@@ -11,7 +11,7 @@ Output (``<workdir>/predict/``): ``<video>.parquet`` with video_id, frame int32,
 and one float32 probability column per behaviour (named after the behaviour; ``other``
 included, the order of ``models.pt``'s ``behaviours``), one row per features-table frame and
 seed, seeds in the order they were trained. The features are handled exactly as in training
-(:func:`stages.classify.read_features`): the same columns, and a gap in the frame numbers
+(:func:`classifiers.features.feature_matrix`): the same columns, and a gap in the frame numbers
 becomes NaN rows, which the classifiers treat as missing values.
 """
 
@@ -59,7 +59,7 @@ STAGE = Stage(
     run="stages.predict:run",
     code=(
         "stages.predict",
-        "stages.classify",
+        "classifiers.features",
         "classifiers.conv1d",
         "classifiers.gbm",
         "classifiers.params",
@@ -92,15 +92,16 @@ def run(ctx) -> None:
     """Predict every frame of one video with every seed's classifier."""
     import numpy as np
 
-    from pipeline.config import stage_config
-    from stages.classify import STAGE as CLASSIFY
-    from stages.classify import read_features
+    from classifiers.features import feature_matrix
 
     models_path = ctx.upstream_path("classify", "models")
     blob, classifiers = load_classifiers(models_path)
     behaviours, trained = list(blob["behaviours"]), list(blob["features"])
-    selection = stage_config(ctx.project, CLASSIFY).features
-    feats = read_features(ctx, ctx.video, selection)
+    feats = feature_matrix(
+        ctx.read_frame("features", "", ctx.video.id),
+        blob["selection"],
+        str(ctx.upstream_path("features", "", ctx.video.id)),
+    )
     if feats.columns != trained:
         diff = sorted(set(feats.columns) ^ set(trained))
         raise BkindError(

@@ -65,17 +65,27 @@ def _targets(module: str, path: Path, node: ast.Import | ast.ImportFrom) -> set[
     return out
 
 
+def _imports(tree: ast.AST):
+    """Every import statement, except under ``if TYPE_CHECKING:`` (never run; for annotations)."""
+    for node in ast.iter_child_nodes(tree):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            yield from (i for n in node.orelse for i in _imports_in(n))
+            continue
+        yield from _imports_in(node)
+
+
+def _imports_in(node: ast.AST):
+    if isinstance(node, (ast.Import, ast.ImportFrom)):
+        yield node
+    else:
+        yield from _imports(node)
+
+
 def _graph() -> dict[str, set[str]]:
     graph = {}
     for module, path in MODULES.items():
         tree = ast.parse(path.read_text(), filename=str(path))
-        graph[module] = set().union(
-            *(
-                _targets(module, path, n)
-                for n in ast.walk(tree)
-                if isinstance(n, (ast.Import, ast.ImportFrom))
-            )
-        )
+        graph[module] = set().union(*(_targets(module, path, n) for n in _imports(tree)))
     return graph
 
 
@@ -126,8 +136,12 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_the_graph_sees_deferred_and_relative_imports():
     # The checks below are only as good as the graph: it must hold the edges that a
-    # top-level-only or absolute-only reading would miss.
+    # top-level-only or absolute-only reading would miss, and none that never run.
     assert "pipeline.store" in GRAPH["pipeline.runner"]
+    tree = ast.parse(
+        "import a\nif TYPE_CHECKING:\n    import b\nelse:\n    import c\ndef f():\n    import d"
+    )
+    assert [n.names[0].name for n in _imports(tree)] == ["a", "c", "d"]
     assert "stages" in GRAPH["bkind.project"]
     deferred = {t for m, ts in GRAPH.items() if m.startswith("bkind.commands") for t in ts}
     assert "pipeline.runner" in deferred or "bkind.project" in deferred

@@ -15,9 +15,9 @@ import torch
 import yaml
 
 from bkind.project import Runner, load_project
+from classifiers.features import contiguous
 from pipeline.store import read_table
 from stages.classify import STAGE as CLASSIFY
-from stages.classify import _contiguous
 from stages.predict import STAGE as PREDICT
 from tests.stages import test_evaluate as te
 from tests.stages.test_classify import GBM, SMALL, TOY_FEATURES, run_stages, write_toy_project
@@ -147,7 +147,7 @@ def test_predict_writes_exactly_what_the_trained_classifiers_predict(
         features = pd.read_parquet(tmp_path / "toy" / f"{vid}.parquet").sort_values("frame")
         frames = features.frame.to_numpy(np.int64)
         values = features[["speed_a", "speed_b", "dist_ab"]].to_numpy(np.float32)
-        _, matrix, rows = _contiguous(frames, values, vid)
+        _, matrix, rows = contiguous(frames, values, vid)
         for seed, clf in caught.items():
             expected = clf.predict_proba([matrix])[0][rows]
             got = table[table.seed == seed]
