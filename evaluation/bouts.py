@@ -19,6 +19,8 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
+from pipeline.labels import OTHER
+
 BOUT_COLUMNS = ("video_id", "behaviour", "start", "stop", "mean_probability")
 SCORE_COLUMNS = (
     "behaviour",
@@ -87,7 +89,7 @@ def bouts_frame(
     classes: np.ndarray,
     probs: np.ndarray,
     behaviours: Sequence[str],
-    other: str = "other",
+    other: str = OTHER,
 ) -> pd.DataFrame:
     """The bouts of one video's hard predictions as a table (BORIS / SimBA style).
 
@@ -112,7 +114,7 @@ def bouts_frame(
 def bout_scores(
     pairs: Sequence[tuple[np.ndarray, np.ndarray]],
     behaviours: Sequence[str],
-    other: str = "other",
+    other: str = OTHER,
     min_overlap: float = 0.5,
 ) -> pd.DataFrame:
     """Bout-level scores per behaviour over several videos' ``(true, predicted)`` classes.

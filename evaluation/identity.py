@@ -22,6 +22,7 @@ import pandas as pd
 import pyarrow as pa
 from scipy.optimize import linear_sum_assignment
 
+from pipeline.keypoints_gt import POINT_COLUMNS
 from pipeline.masks import iter_masks
 
 
@@ -285,7 +286,7 @@ def keypoints_gt_points(keypoints: pd.DataFrame, keypoint: str | None = None) ->
         Which keypoint stands for the animal (e.g. ``"thorax"``); ``None``: the mean of all
         of an agent's visible keypoints in the frame.
     """
-    for col in ("frame", "agent", "keypoint", "x", "y"):
+    for col in POINT_COLUMNS:
         if col not in keypoints.columns:
             raise ValueError(f"keypoints: missing column {col!r}")
     kp = keypoints

@@ -28,97 +28,13 @@ import numpy as np
 import pandas as pd
 from sklearn.metrics import average_precision_score, confusion_matrix, precision_recall_curve
 
-from pipeline.errors import BkindError
+from pipeline.labels import OTHER
 
 logger = logging.getLogger(__name__)
-
-OTHER = "other"
-"""The behaviour of frames without a label row; excluded from MAP and macro F1."""
 
 
 class UndefinedMetricWarning(UserWarning):
     """A metric is NaN because the behaviour does not occur in the scored ground truth."""
-
-
-def behaviour_vocabulary(behaviours: Iterable[str], other: str = OTHER) -> list[str]:
-    """Sorted behaviour names, always including ``other``, which comes last.
-
-    Parameters
-    ----------
-    behaviours
-        Behaviour names as they occur in the label files (duplicates allowed).
-    other
-        Name of the background behaviour.
-
-    Returns
-    -------
-    list of str
-        Unique names, sorted, then ``other``.
-    """
-    names = sorted({str(b) for b in behaviours} - {other})
-    return [*names, other]
-
-
-def labels_to_targets(
-    labels: pd.DataFrame,
-    frames: np.ndarray,
-    behaviours: Sequence[str],
-    *,
-    multilabel: bool = False,
-    other: str = OTHER,
-    source: str = "labels",
-) -> np.ndarray:
-    """Per-frame targets of one video from a labels table (contract: frame, behavior).
-
-    Parameters
-    ----------
-    labels
-        Rows of one video with columns ``frame`` and ``behavior``; frames without a row are
-        ``other``.
-    frames
-        The frame numbers to produce targets for (e.g. the features table's frames).
-    behaviours
-        The vocabulary; a label outside it is an error.
-    multilabel
-        False: one class index per frame (several rows for one frame are an error).
-        True: a multi-hot matrix; ``other`` is set where no other behaviour is.
-    other
-        Name of the background behaviour (must be in ``behaviours``).
-    source
-        Name of the labels file, used in error messages.
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(n,)`` int64 class indices, or ``(n, C)`` float32 multi-hot when ``multilabel``.
-    """
-    index = {b: i for i, b in enumerate(behaviours)}
-    if other not in index:
-        raise ValueError(f"behaviour vocabulary must contain {other!r}")
-    frames = np.asarray(frames)
-    position = pd.Series(np.arange(len(frames)), index=frames)
-    if position.index.has_duplicates:
-        raise BkindError(f"{source}: duplicate frame numbers in the frames to label")
-    unknown = set(labels["behavior"].astype(str)) - set(index)
-    if unknown:
-        raise BkindError(f"{source}: behaviours not in the vocabulary: {sorted(unknown)}")
-    rows = labels[labels["frame"].isin(position.index)]
-    pos = position.loc[rows["frame"].to_numpy()].to_numpy()
-    cls = rows["behavior"].astype(str).map(index).to_numpy()
-    if multilabel:
-        out = np.zeros((len(frames), len(behaviours)), dtype=np.float32)
-        out[pos, cls] = 1.0
-        out[out.sum(axis=1) == 0, index[other]] = 1.0
-        return out
-    dup = rows["frame"][rows["frame"].duplicated()]
-    if len(dup):
-        raise BkindError(
-            f"{source}: frame {int(dup.iloc[0])} has several behaviour rows; "
-            "use multilabel: true for overlapping behaviours"
-        )
-    out = np.full(len(frames), index[other], dtype=np.int64)
-    out[pos] = cls
-    return out
 
 
 def _binary_truth(y_true: np.ndarray, n_classes: int) -> np.ndarray:

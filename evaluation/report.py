@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from evaluation.metrics import OTHER
+from pipeline.labels import OTHER
 
 
 @dataclass

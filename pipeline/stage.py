@@ -16,7 +16,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from pipeline.config import Project, ProjectError, VideoSpec
+from pipeline.config import Project, ProjectError, VideoSpec, stage_config
 from pipeline.store import ArtifactError, TableSpec, TableWriter, read_table, write_table
 
 log = logging.getLogger(__name__)
@@ -187,6 +187,10 @@ class StageContext:
                 f"stage {self.stage.name!r} reads {stage!r}, which it does not declare upstream"
             )
         return self._stages[stage]
+
+    def upstream_config(self, stage: str) -> Any:
+        """The validated config of an upstream stage (how its outputs were made)."""
+        return stage_config(self.project, self._upstream(stage))
 
     def upstream_path(self, stage: str, artifact: str = "", video_id: str | None = None) -> Path:
         """Path of an upstream stage's artifact (``video_id`` defaults to this stage's video)."""

@@ -43,9 +43,6 @@ from pipeline.stage import Artifact, Stage
 
 logger = logging.getLogger(__name__)
 
-RESERVED = ("video_id", "frame", "seed")
-"""Columns of the classify table that are not behaviour probabilities."""
-
 CLASSIFY_SCHEMA = pa.schema(
     [("video_id", pa.string()), ("frame", pa.int32()), ("seed", pa.int32())]
 )
@@ -209,46 +206,11 @@ STAGE = Stage(
         "classifiers.gbm",
         "classifiers.validation",
         "evaluation.metrics",
+        "pipeline.labels",
     ),
     inputs=_inputs,
     description="behaviour classifier (1D-conv or boosted trees): per-frame probabilities",
 )
-
-
-def read_labels(video: VideoSpec):
-    """The labels of ``video`` (contract: video_id, frame, behavior) as a DataFrame.
-
-    Rows of other videos in the same file are ignored; a file with rows but none for this
-    video is an error (a mislabelled ``labels:`` entry would otherwise read as all 'other').
-
-    Returns
-    -------
-    pandas.DataFrame or None
-        Columns ``frame`` (int64) and ``behavior`` (str); None when the video has no labels.
-    """
-    from pipeline.store import read_table
-
-    if video.labels is None:
-        return None
-    df = read_table(video.labels).to_pandas()
-    missing = {"frame", "behavior"} - set(df.columns)
-    if missing:
-        raise BkindError(f"{video.labels}: labels lack column(s) {sorted(missing)}")
-    if "video_id" in df.columns:
-        ids = set(df["video_id"].astype(str))
-        df = df[df["video_id"].astype(str) == video.id]
-        if df.empty and ids:
-            raise BkindError(
-                f"{video.labels}: no rows for video {video.id!r} (file has {sorted(ids)[:5]})"
-            )
-    if df["frame"].isna().any() or df["behavior"].isna().any():
-        raise BkindError(f"{video.labels}: labels have empty frame or behavior values")
-    frames = df["frame"].to_numpy()
-    if not np.all(np.mod(frames, 1) == 0) or (frames < 0).any():
-        raise BkindError(f"{video.labels}: frame numbers must be non-negative integers")
-    return df.assign(frame=frames.astype(np.int64), behavior=df["behavior"].astype(str))[
-        ["frame", "behavior"]
-    ]
 
 
 def feature_columns(columns: list[str], selection: str | tuple[str, ...], source: str) -> list[str]:
@@ -312,7 +274,13 @@ def run(ctx) -> None:
     import pandas as pd
     import torch
 
-    from evaluation.metrics import OTHER, behaviour_vocabulary, labels_to_targets
+    from pipeline.labels import (
+        OTHER,
+        RESERVED,
+        behaviour_vocabulary,
+        labels_to_targets,
+        read_labels,
+    )
     from pipeline.store import atomic_path
 
     cfg = ctx.config

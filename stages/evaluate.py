@@ -144,6 +144,8 @@ STAGE = Stage(
         "evaluation.metrics",
         "evaluation.regression",
         "evaluation.report",
+        "pipeline.keypoints_gt",
+        "pipeline.labels",
     ),
     inputs=_inputs,
     needs=_needs,
@@ -182,22 +184,12 @@ def _classification(ctx, notes: list[str]):
 
     from classifiers.validation import decide
     from evaluation.bouts import BOUT_COLUMNS, bout_scores, bouts_frame, drop_short_bouts, smooth
-    from evaluation.metrics import (
-        OTHER,
-        confusion,
-        labels_to_targets,
-        mean_std,
-        metrics_frame,
-        pr_curve,
-        score_seeds,
-    )
+    from evaluation.metrics import confusion, mean_std, metrics_frame, pr_curve, score_seeds
     from evaluation.report import Ethogram
-    from pipeline.config import stage_config
-    from stages.classify import RESERVED, read_labels
-    from stages.classify import STAGE as CLASSIFY
+    from pipeline.labels import OTHER, RESERVED, labels_to_targets, read_labels
 
     cfg = ctx.config
-    multilabel = stage_config(ctx.project, CLASSIFY).multilabel
+    multilabel = ctx.upstream_config("classify").multilabel
     behaviours, seeds, thresholds, other = None, None, {}, None
     truth, probs, decisions, ethograms, bouts = [], {}, {}, [], []
     for v in ctx.videos:
@@ -315,17 +307,6 @@ def _frame_size(v: VideoSpec) -> tuple[int, int]:
     return info.width, info.height
 
 
-def _read_gt(v: VideoSpec):
-    from pipeline.store import read_table
-
-    df = read_table(v.keypoints_gt).to_pandas()
-    if "video_id" in df.columns:
-        df = df[df["video_id"].astype(str) == v.id]
-    if df.empty:
-        raise BkindError(f"{v.keypoints_gt}: no ground-truth keypoints for video {v.id!r}")
-    return df
-
-
 def _within_video(gt, tracks, v: VideoSpec, notes: list[str]):
     """The ground-truth rows of frames the video has (one tracks row per frame and agent).
 
@@ -393,6 +374,7 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
         mask_ellipse_inputs,
         match_gt_agents,
     )
+    from pipeline.keypoints_gt import read_keypoints_gt
 
     gt_videos = [v for v in ctx.videos if v.keypoints_gt is not None]
     if not any(v.split == "train" for v in gt_videos) or not any(
@@ -403,7 +385,7 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
             "test videos: skipped"
         )
         return []
-    gts = {v.id: _read_gt(v) for v in gt_videos}
+    gts = {v.id: read_keypoints_gt(v.keypoints_gt, v.id) for v in gt_videos}
     agents = list(range(1, ctx.project.agents + 1))
     tracks = {v.id: ctx.read_frame("segment", "tracks", v.id) for v in gt_videos}
     for v in gt_videos:

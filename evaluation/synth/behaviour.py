@@ -25,9 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.labels import OTHER
+
 logger = logging.getLogger(__name__)
 
-OTHER = "other"
 BEHAVIOURS = ("investigation", "chase", "attack", "mount")
 """The labelled behaviours (besides ``other``), in the column order used downstream."""
 LABELS = (*BEHAVIOURS, OTHER)

@@ -30,8 +30,8 @@ import yaml
 from evaluation.synth.behaviour import LABELS, shares
 from evaluation.synth.config import SynthConfig
 from evaluation.synth.world import World
-from pipeline.formats import KEYPOINTS_GT as KEYPOINTS_GT_SPEC
-from pipeline.formats import LABELS as LABELS_SPEC
+from pipeline.keypoints_gt import KEYPOINTS_GT as KEYPOINTS_GT_SPEC
+from pipeline.labels import LABELS as LABELS_SPEC
 from pipeline.masks import MASKS_SCHEMA, encode_label_map
 from pipeline.progress import progress
 from pipeline.store import TableSpec, TableWriter, atomic_path, atomic_write_bytes, write_table

@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from evaluation.synth.behaviour import BEHAVIOURS, OTHER
 from evaluation.synth.world import World
 
 # Per-agent overlay colours (RGB), distinct from the animals' coats.
@@ -67,7 +68,7 @@ def annotate(world: World, frame: int, scale: int = 2) -> np.ndarray:
 def pick_frames(world: World, per_label: int = 1) -> list[int]:
     """Middle frames of the first bouts of each behaviour (``other`` first)."""
     picks: list[int] = []
-    for label in ("other", "investigation", "chase", "attack", "mount"):
+    for label in (OTHER, *BEHAVIOURS):
         bouts = [b for b in world.schedule if b.label == label and b.frames >= 3]
         picks += [b.start + b.frames // 2 for b in bouts[:per_label]]
     return picks

@@ -38,35 +38,15 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.errors import BkindError
-from pipeline.store import TableSpec, atomic_path, write_table
+from pipeline.input_tables import InputError
+from pipeline.keypoints_gt import KEYPOINTS_GT, check_keypoints
+from pipeline.labels import LABELS, check_labels
+from pipeline.store import atomic_path, write_table
 
 log = logging.getLogger(__name__)
 
 FORMATS = ("calms21", "flyvsfly", "sleap", "dlc")
 """The source formats ``bkind import`` understands."""
-
-KEYPOINTS_GT = TableSpec(
-    pa.schema(
-        [
-            ("video_id", pa.string()),
-            ("frame", pa.int32()),
-            ("agent", pa.int16()),
-            ("keypoint", pa.string()),
-            ("x", pa.float32()),
-            ("y", pa.float32()),
-            ("visible", pa.bool_()),
-        ]
-    )
-)
-"""The keypoints_gt table the importers write (agent as int 1..N)."""
-
-LABELS = TableSpec(
-    pa.schema([("video_id", pa.string()), ("frame", pa.int32()), ("behavior", pa.string())])
-)
-"""The behaviour-labels table the importers write."""
-
-BACKGROUND = "other"
-"""The behaviour name of unlabelled frames (no row in a labels table)."""
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
@@ -324,25 +304,6 @@ def sanitize_video_id(name: str, taken: set[str] | None = None) -> str:
     return vid
 
 
-def labels_table(video_id: str, frames: np.ndarray, behaviors: Sequence[str]) -> pa.Table:
-    """A labels table from parallel arrays of frame indices and behaviour names.
-
-    Rows whose behaviour is :data:`BACKGROUND` are dropped; duplicates are removed; rows are
-    sorted by frame and behaviour.
-    """
-    frames = np.asarray(frames, dtype=np.int64)
-    behaviors = np.asarray(behaviors, dtype=object)
-    keep = behaviors != BACKGROUND
-    pairs = sorted(set(zip(frames[keep].tolist(), behaviors[keep].tolist(), strict=True)))
-    return pa.table(
-        {
-            "video_id": pa.array([video_id] * len(pairs), pa.string()),
-            "frame": pa.array([p[0] for p in pairs], pa.int32()),
-            "behavior": pa.array([p[1] for p in pairs], pa.string()),
-        }
-    )
-
-
 @dataclass
 class ImportedVideo:
     """One video of an import, ready to be written into a project.
@@ -483,14 +444,13 @@ def write_project(
 
 
 def _checked(v: ImportedVideo) -> ImportedVideo:
-    """``v`` with its tables checked against its video (:mod:`pipeline.inputs`).
+    """``v`` with its tables checked against its video (the contracts' checks).
 
     Frame numbers well past the video's end, or points well outside its frames, are an error
     naming the source, the video and the numbers (a file of another video, or of the whole
     recording when the video is a part of it); a small overhang is a warning. Keypoint rows
     past the video's end are dropped, so the ground truth covers the video only.
     """
-    from pipeline.inputs import InputError, check_keypoints, check_labels
     from pipeline.video import Clip, probe
 
     source = v.path if v.frames is None else Clip(v.path, v.frames[0], v.frames[1])

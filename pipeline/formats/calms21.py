@@ -36,11 +36,11 @@ from pipeline.formats import (
     FormatError,
     ImportedVideo,
     Pose,
-    labels_table,
     sanitize_video_id,
     video_stem_matches,
     write_project,
 )
+from pipeline.labels import labels_table
 
 log = logging.getLogger(__name__)
 

@@ -167,7 +167,7 @@ STAGE = Stage(
     config=FeaturesConfig,
     artifacts=(Artifact("", FEATURES_SCHEMA, extra_columns=pa.float32()),),
     run="stages.features.run:run",
-    code=("stages.features",),
+    code=("stages.features", "pipeline.keypoints_gt"),
     inputs=_inputs,
     # Features of ground-truth keypoints need no discovered keypoints.
     needs=lambda c, p: ("segment",) if c.source == "gt" else ("heatmaps", "segment"),

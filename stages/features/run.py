@@ -11,19 +11,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.errors import BkindError
+from pipeline.keypoints_gt import KeypointsGTError, read_keypoints_gt
 from pipeline.stage import StageContext
 from pipeline.store import ArtifactError
 from pipeline.video import probe
 from stages.features.compute import KeypointSeries, TrackSeries, compute_features, kp_label
 
 log = logging.getLogger(__name__)
-
-GT_COLUMNS = ("video_id", "frame", "agent", "keypoint", "x", "y")
-
-
-class KeypointsGTError(BkindError):
-    """A ground-truth keypoints table cannot be used (the message names file and column)."""
 
 
 def video_frames(masks_path: Path) -> int:
@@ -122,21 +116,7 @@ def gt_series(
     Agents map to slots 1..N in sorted order, keypoint names to 0..K-1 in sorted order
     (see :mod:`stages.features`). Frames without a row are missing.
     """
-    if not path.is_file():
-        raise KeypointsGTError(f"{path}: keypoints_gt file does not exist")
-    try:
-        table = pq.read_table(path)
-    except (pa.ArrowException, OSError) as exc:
-        raise KeypointsGTError(f"{path}: not a readable Parquet file ({exc})") from exc
-    for c in GT_COLUMNS:
-        if c not in table.schema.names:
-            raise KeypointsGTError(
-                f"{path}: keypoints_gt has no column {c!r} (needs {', '.join(GT_COLUMNS)})"
-            )
-    df = table.select(list(GT_COLUMNS)).to_pandas()
-    df = df[df["video_id"].astype(str) == video_id]
-    if df.empty:
-        raise KeypointsGTError(f"{path}: keypoints_gt has no rows with video_id {video_id!r}")
+    df = read_keypoints_gt(path, video_id)
     agent_ids = _sorted_ids(list(df["agent"].unique()))
     if len(agent_ids) != n_agents:
         raise KeypointsGTError(

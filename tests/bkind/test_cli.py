@@ -92,11 +92,10 @@ def test_bad_labels_and_ground_truth_are_the_tools_own_errors(tmp_path, capsys):
     import pandas as pd
     import pytest
 
-    from evaluation.metrics import labels_to_targets
     from evaluation.regression import keypoint_matrix
     from pipeline.config import VideoSpec
     from pipeline.errors import BkindError
-    from stages.classify import read_labels
+    from pipeline.labels import labels_to_targets, read_labels
 
     labels = tmp_path / "labels.parquet"
     pd.DataFrame({"video_id": ["a"], "frame": [0], "behaviour": ["walk"]}).to_parquet(labels)

@@ -9,10 +9,8 @@ from sklearn.metrics import average_precision_score, f1_score
 from evaluation.metrics import (
     UndefinedMetricWarning,
     average_precision,
-    behaviour_vocabulary,
     confusion,
     f1_scores,
-    labels_to_targets,
     macro_f1,
     mean_average_precision,
     mean_std,
@@ -20,6 +18,7 @@ from evaluation.metrics import (
     pr_curve,
     score_seeds,
 )
+from pipeline.labels import behaviour_vocabulary, labels_to_targets
 
 BEHAVIOURS = ["attack", "mount", "other"]
 

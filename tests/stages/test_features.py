@@ -14,6 +14,7 @@ import yaml
 
 from bkind.project import load_project
 from pipeline.config import stage_config
+from pipeline.keypoints_gt import KeypointsGTError
 from pipeline.masks import MASKS_SCHEMA, encode_label_map
 from pipeline.stage import Artifact, Stage, StageContext
 from pipeline.store import ArtifactError, conform, read_table, write_table
@@ -28,7 +29,7 @@ from stages.features.compute import (
     plan_gaps,
     smooth,
 )
-from stages.features.run import KeypointsGTError, run
+from stages.features.run import run
 from stages.heatmaps import STAGE as HEATMAPS
 
 FPS = 30.0

@@ -1,0 +1,127 @@
+"""The checks every side-input table shares: reading the file, its columns, its rows, its frames.
+
+A project's side inputs (:mod:`pipeline.labels`, :mod:`pipeline.keypoints_gt`, the masks_gt of
+:mod:`pipeline.inputs`) are Parquet tables that a user or an importer writes. Their validators
+read them with :func:`read_input`, require columns with :func:`require_columns`, take the
+rows of one video with :func:`rows_of_video`, read frame numbers and coordinates with
+:func:`integer_column` and :func:`number_column`, and check frame numbers against the video
+with :func:`check_frame_range`. Every error is an :class:`InputError` that names the file,
+the table (``what``: ``labels``, ``keypoints_gt``, ``masks_gt``), the video, the column and the
+numbers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.errors import BkindError
+
+
+class InputError(BkindError):
+    """A labels, keypoints_gt or masks_gt file does not fit its contract or its video."""
+
+
+def overhang_tolerance(n_frames: int) -> int:
+    """Frames past the video's end that are a warning rather than an error (1%, at least 2)."""
+    return max(2, n_frames // 100)
+
+
+def read_input(path: Path, what: str, columns: Sequence[str] | None = None) -> pa.Table:
+    """The Parquet table at ``path`` (only ``columns``, if given); an error if it cannot be read."""
+    if not path.is_file():
+        raise InputError(f"{path}: {what} file does not exist")
+    try:
+        return pq.read_table(path, columns=list(columns) if columns else None)
+    except (pa.ArrowException, OSError) as exc:
+        raise InputError(f"{path}: {what} is not a readable Parquet file ({exc})") from exc
+
+
+def require_columns(table: pa.Table, path: Path | str, what: str, columns: Sequence[str]) -> None:
+    """An error naming the columns of ``columns`` that ``table`` lacks, if any."""
+    missing = [c for c in columns if c not in table.schema.names]
+    if missing:
+        raise InputError(
+            f"{path}: {what} has no column {', '.join(repr(c) for c in missing)} "
+            f"(needs {', '.join(columns)})"
+        )
+
+
+def _type_name(t: pa.DataType) -> str:
+    return "text" if pa.types.is_string(t) or pa.types.is_large_string(t) else str(t)
+
+
+def _numeric_column(
+    table: pa.Table, column: str, path: Path | str, what: str, holds: str
+) -> pa.ChunkedArray:
+    """``column`` when it holds integers or floats; an error names its type and a value."""
+    col = table.column(column)
+    if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
+        example = next((v for v in col.to_pylist() if v is not None), None)
+        raise InputError(
+            f"{path}: {what} column {column!r} holds {_type_name(col.type)} values "
+            f"(e.g. {example!r}); it must hold {holds}"
+        )
+    return col
+
+
+def integer_column(table: pa.Table, column: str, path: Path | str, what: str) -> np.ndarray:
+    """The integer values of ``column``; an error names a non-integer type or value."""
+    col = _numeric_column(table, column, path, what, "integer frame numbers")
+    if col.null_count:
+        raise InputError(f"{path}: {what} column {column!r} has {col.null_count} empty value(s)")
+    values = col.to_numpy(zero_copy_only=False)
+    if pa.types.is_floating(col.type):
+        bad = ~np.isfinite(values) | (np.mod(values, 1) != 0)
+        if bad.any():
+            raise InputError(
+                f"{path}: {what} column {column!r} holds a non-integer value "
+                f"{values[bad][0]!r}; it must hold integer frame numbers"
+            )
+    return values.astype(np.int64)
+
+
+def number_column(table: pa.Table, column: str, path: Path | str, what: str) -> np.ndarray:
+    """The values of a numeric column as float64 (nulls as NaN)."""
+    col = _numeric_column(table, column, path, what, "numbers (pixels)")
+    return col.to_numpy(zero_copy_only=False).astype(np.float64)
+
+
+def rows_of_video(table: pa.Table, path: Path | str, what: str, video_id: str) -> pa.Table:
+    """The rows of ``video_id`` when the table has a ``video_id`` column (else all of them)."""
+    if "video_id" not in table.schema.names:
+        return table
+    ids = table.column("video_id").cast(pa.string()).to_numpy(zero_copy_only=False)
+    keep = ids == video_id
+    if len(ids) and not keep.any():
+        # A file with rows but none for this video is a mislabelled entry, not "no labels".
+        found = sorted({str(i) for i in ids})
+        raise InputError(
+            f"{path}: {what} has no rows for video {video_id!r} (file has {found[:5]})"
+        )
+    return table.filter(pa.array(keep))
+
+
+def check_frame_range(
+    frames: np.ndarray, n_frames: int, path: Path | str, what: str, video_id: str
+) -> list[str]:
+    """Check frame numbers against a video of ``n_frames`` frames; warnings for an overhang."""
+    if frames.size == 0:
+        return []
+    lo, hi = int(frames.min()), int(frames.max())
+    if lo < 0:
+        raise InputError(f"{path}: {what} of video {video_id!r} has negative frame {lo}")
+    if n_frames <= 0 or hi < n_frames:
+        return []
+    beyond = int(np.unique(frames[frames >= n_frames]).size)
+    msg = (
+        f"{path}: {what} of video {video_id!r} reach frame {hi}, but the video has {n_frames} "
+        f"frames (0..{n_frames - 1}); {beyond} frame(s) lie beyond its end"
+    )
+    if hi - (n_frames - 1) > overhang_tolerance(n_frames):
+        raise InputError(msg + " (another video's or the whole file's frame numbers?)")
+    return [msg + "; they are ignored"]
