@@ -52,6 +52,7 @@ def world(root: Path, seed: int, frames: int, size: int) -> Path:
 def run_row(path: Path, classify: dict, evaluate: dict) -> tuple[pd.DataFrame, float]:
     """Run the project with these settings; return evaluate's metrics and classify's seconds."""
     from bkind.project import Runner, load_project
+    from pipeline.project_file import write_project_file
 
     data = yaml.safe_load(path.read_text())
     data["device"] = "cpu"
@@ -60,7 +61,7 @@ def run_row(path: Path, classify: dict, evaluate: dict) -> tuple[pd.DataFrame, f
         "classify": {"seeds": SEEDS, **classify},
         "evaluate": {"keypoints": False, "regression": False, **evaluate},
     }
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    write_project_file(path, data)
     t0 = time.perf_counter()
     Runner(load_project(path)).run()
     seconds = time.perf_counter() - t0

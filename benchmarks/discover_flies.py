@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import torch
-import yaml
 from shared_data import flies  # benchmarks/ is on sys.path when run as a script
 
 from bkind.project import Runner, load_project
 from pipeline.masks import iter_masks
+from pipeline.project_file import project_document, write_project_file
 from pipeline.video import probe, read_frames
 from stages.discover import STAGE as DISCOVER
 from stages.discover import DiscoverConfig
@@ -38,16 +38,14 @@ VIDEO = flies() / "centered_pair_low_quality.mp4"
 def segment(video: Path, workdir: Path) -> Path:
     """Run the segment stage on the whole video; returns its masks file."""
     workdir.mkdir(parents=True, exist_ok=True)
-    project = workdir / "project.yaml"
-    project.write_text(
-        yaml.safe_dump(
-            {
-                "workdir": "work",
-                "agents": 2,
-                "videos": [{"id": "flies", "path": str(video), "split": "train"}],
-                "stages": {"segment": {"method": "background"}},
-            }
-        )
+    project = write_project_file(
+        workdir / "project.yaml",
+        project_document(
+            2,
+            [{"id": "flies", "path": str(video), "split": "train"}],
+            workdir="work",
+            stages={"segment": {"method": "background"}},
+        ),
     )
     p = load_project(project, stages=[SEGMENT, DISCOVER])
     Runner(p, [SEGMENT]).run()

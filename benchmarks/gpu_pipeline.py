@@ -50,6 +50,7 @@ def prepare(out: Path, args: argparse.Namespace, device: str) -> Path:
 
     from bkind.project import Runner, load_project
     from evaluation.synth import SynthConfig, make_dataset
+    from pipeline.project_file import write_project_file
 
     data_dir = out / "data"
     path = make_dataset(
@@ -73,7 +74,7 @@ def prepare(out: Path, args: argparse.Namespace, device: str) -> Path:
         },
         "heatmaps": {"batch_size": args.batch},
     }
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    write_project_file(path, data)
     Runner(load_project(path)).run(until="discover")
     return path
 

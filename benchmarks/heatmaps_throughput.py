@@ -139,6 +139,7 @@ def _prepare(out: Path, frames: int, short: int, size: int, width: int, height: 
 
     from bkind.project import Runner, load_project
     from evaluation.synth import SynthConfig, make_dataset
+    from pipeline.project_file import project_document, write_project_file
 
     data = out / "data"
     if not (data / "project.yaml").is_file():
@@ -151,21 +152,20 @@ def _prepare(out: Path, frames: int, short: int, size: int, width: int, height: 
     short_path = data / "videos" / "short.mp4"
     if not short_path.is_file():
         _cut_video(data / long_video["path"], short_path, short, float(long_video["fps"]))
-    project = {
-        "workdir": f"work{size}",
-        "agents": src["agents"],
-        "device": "cpu",
-        "videos": [
+    project = project_document(
+        src["agents"],
+        [
             {"id": "long", "path": long_video["path"], "split": "train", "fps": long_video["fps"]},
             {"id": "short", "path": "videos/short.mp4", "split": "test", "fps": long_video["fps"]},
         ],
-        "stages": {
+        workdir=f"work{size}",
+        device="cpu",
+        stages={
             "discover": {"image_size": size, "epochs": 1, "steps_per_epoch": 3, "batch_size": 2},
             "heatmaps": {"batch_size": 16},
         },
-    }
-    path = data / f"project{size}.yaml"
-    path.write_text(yaml.safe_dump(project, sort_keys=False))
+    )
+    path = write_project_file(data / f"project{size}.yaml", project)
     stages = _stages()
     Runner(load_project(path, stages=stages), stages=stages).run(until="discover")
     return path

@@ -36,6 +36,8 @@ from pathlib import Path
 
 import yaml
 
+from pipeline.project_file import write_project_file
+
 log = logging.getLogger("paper_protocol")
 
 PAPER = {
@@ -118,12 +120,11 @@ def variant_file(project: Path, variant: str, features: str, overrides: dict[str
         stages.setdefault(stage, {}).update(values)
     doc["stages"] = stages
     doc["workdir"] = f"runs/{variant}"
-    path = project.with_name(f"bench-{variant}-{features}.yaml")
-    path.write_text(
-        f"# written by benchmarks/paper_protocol.py from {project.name}\n"
-        + yaml.safe_dump(doc, sort_keys=False)
+    return write_project_file(
+        project.with_name(f"bench-{variant}-{features}.yaml"),
+        doc,
+        [f"written by benchmarks/paper_protocol.py from {project.name}"],
     )
-    return path
 
 
 def run_and_read(path: Path) -> tuple[dict[str, float], float]:

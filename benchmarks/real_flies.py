@@ -60,6 +60,7 @@ from evaluation.regression import (
 )
 from pipeline.formats.sleap import read_sleap, select_tracks
 from pipeline.masks import iter_masks
+from pipeline.project_file import write_project_file
 from pipeline.video import iter_frames, probe, read_frames
 from stages.segment import STAGE as SEGMENT
 
@@ -203,7 +204,7 @@ def segment_full_video(name: str, root: Path, segment: dict, data: dict) -> dict
         "videos": [{"id": name, "path": str(DATA / mp4), "split": "train", "fps": fps}],
         "stages": {"segment": segment},
     }
-    (full / "project.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    write_project_file(full / "project.yaml", doc)
     project = load_project(full / "project.yaml", stages=[SEGMENT])
     Runner(project, [SEGMENT]).run()
     masks = project.workdir / "segment" / f"{name}.masks.parquet"
@@ -235,9 +236,7 @@ def write_project(workdir: Path, data: dict, discover: dict, segment: dict) -> P
         "videos": videos,
         "stages": {"segment": segment, "discover": discover},
     }
-    path = workdir / "project.yaml"
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    return path
+    return write_project_file(workdir / "project.yaml", doc)
 
 
 def run_pipeline(project_path: Path, segment_cache: Path | None) -> tuple[object, float]:

@@ -31,6 +31,7 @@ from pathlib import Path
 import yaml
 
 from pipeline.formats.sleap import import_sleap
+from pipeline.project_file import write_project_file
 from pipeline.store import atomic_path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -63,7 +64,7 @@ def make(name: str, data: Path) -> Path:
         test_fraction=TEST_FRACTION,
     )
     text = (out / "project.yaml").read_text()
-    header = "".join(line + "\n" for line in text.splitlines() if line.startswith("#"))
+    header = [line.removeprefix("# ") for line in text.splitlines() if line.startswith("#")]
     doc = yaml.safe_load(text)
     # Paths relative to the project folder, so that a clone anywhere (with the data beside it,
     # or configs re-made with --data) runs them; the import wrote absolute ones.
@@ -76,12 +77,9 @@ def make(name: str, data: Path) -> Path:
     ):
         d = dict(doc, workdir=f"runs/{variant}")
         d["stages"] = {"discover": dict(FLY_DISCOVER, masking=masking)}
-        with atomic_path(path) as tmp:
-            tmp.write_text(
-                header
-                + f"# Variant: {variant} (discover.masking = {masking}).\n"
-                + yaml.safe_dump(d, sort_keys=False)
-            )
+        write_project_file(
+            path, d, [*header, f"Variant: {variant} (discover.masking = {masking})."]
+        )
     return out
 
 

@@ -84,7 +84,7 @@ def write_variant(data_yaml: Path, out: Path, name: str, stages: dict[str, dict[
     """Write the project file of one demo variant, pointing at the synthetic data."""
     import yaml
 
-    from pipeline.store import atomic_write_bytes
+    from pipeline.project_file import write_project_file
 
     project = yaml.safe_load(data_yaml.read_text())
     base = data_yaml.parent
@@ -95,9 +95,7 @@ def write_variant(data_yaml: Path, out: Path, name: str, stages: dict[str, dict[
     project["workdir"] = str((out / "runs" / name).resolve())
     project["device"] = "cpu"
     project["stages"] = stages
-    path = out / f"{name}.yaml"
-    atomic_write_bytes(path, yaml.safe_dump(project, sort_keys=False).encode())
-    return path
+    return write_project_file(out / f"{name}.yaml", project)
 
 
 def run_demo(

@@ -22,10 +22,10 @@ import logging
 import os
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import yaml
 
 from evaluation.synth.behaviour import LABELS, shares
 from evaluation.synth.config import SynthConfig
@@ -34,7 +34,8 @@ from pipeline.keypoints_gt import KEYPOINTS_GT as KEYPOINTS_GT_SPEC
 from pipeline.labels import LABELS as LABELS_SPEC
 from pipeline.masks import MASKS_SCHEMA, encode_label_map
 from pipeline.progress import progress
-from pipeline.store import TableSpec, TableWriter, atomic_path, atomic_write_bytes, write_table
+from pipeline.project_file import project_document, video_entry, write_project_file
+from pipeline.store import TableSpec, TableWriter, atomic_write_bytes, write_table
 
 logger = logging.getLogger(__name__)
 
@@ -123,7 +124,7 @@ class _FrameSink:
             shutil.rmtree(self.tmp, ignore_errors=True)
 
 
-def write_video(world: World, out_dir: Path) -> dict[str, str]:
+def write_video(world: World, out_dir: Path) -> dict[str, Any]:
     """Render one world into ``out_dir``; return its project-file entry (relative paths)."""
     cfg, vid = world.cfg, world.video_id
     video_rel = f"videos/{vid}.mp4" if cfg.frame_format == "mp4" else f"videos/{vid}"
@@ -167,15 +168,16 @@ def write_video(world: World, out_dir: Path) -> dict[str, str]:
     sink.commit()
     write_table(out_dir / kp_rel, keypoints_table(world, visible), TableSpec(KEYPOINTS_GT_SCHEMA))
     write_table(out_dir / labels_rel, labels_table(world), TableSpec(LABELS_SCHEMA))
-    return {
-        "id": vid,
-        "path": video_rel,
-        "split": world.split,
-        "fps": float(world.fps),
-        "labels": labels_rel,
-        "keypoints_gt": kp_rel,
-        "masks_gt": masks_rel,
-    }
+    return video_entry(
+        out_dir,
+        vid,
+        out_dir / video_rel,
+        world.split,
+        fps=world.fps,
+        labels=out_dir / labels_rel,
+        keypoints_gt=out_dir / kp_rel,
+        masks_gt=out_dir / masks_rel,
+    )
 
 
 def make_dataset(out_dir: str | Path, cfg: SynthConfig) -> Path:
@@ -220,13 +222,10 @@ def make_dataset(out_dir: str | Path, cfg: SynthConfig) -> Path:
         },
     }
     atomic_write_bytes(out_dir / "synth.json", (json.dumps(info, indent=2) + "\n").encode())
-    project = {"workdir": "work", "agents": cfg.agents, "videos": entries, "stages": {}}
-    text = (
-        f"# Synthetic dataset written by `bkind synth` (seed {cfg.seed}); see synth.json.\n"
-        + yaml.safe_dump(project, sort_keys=False, default_flow_style=False)
+    path = write_project_file(
+        out_dir / "project.yaml",
+        project_document(cfg.agents, entries, workdir="work", stages={}),
+        [f"Synthetic dataset written by `bkind synth` (seed {cfg.seed}); see synth.json."],
     )
-    path = out_dir / "project.yaml"
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
     logger.info("wrote %s (%d videos)", path, cfg.videos)
     return path

@@ -41,6 +41,7 @@ from pipeline.errors import BkindError
 from pipeline.input_tables import InputError
 from pipeline.keypoints_gt import KEYPOINTS_GT, check_keypoints
 from pipeline.labels import LABELS, check_labels
+from pipeline.project_file import project_document, video_entry, write_project_file
 from pipeline.store import atomic_path, write_table
 
 log = logging.getLogger(__name__)
@@ -340,16 +341,6 @@ class ImportedVideo:
     frames: tuple[int, int] | None = None
 
 
-def _yaml_path(path: Path, base: Path) -> str:
-    """``path`` relative to ``base`` when it lies inside it, else absolute."""
-    path = Path(path).resolve()
-    base = base.resolve()
-    try:
-        return path.relative_to(base).as_posix()
-    except ValueError:
-        return str(path)
-
-
 def write_project(
     out_dir: str | Path,
     videos: Sequence[ImportedVideo],
@@ -386,9 +377,7 @@ def write_project(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     yaml_path = out / "project.yaml"
-    doc: dict[str, Any] = {"workdir": "runs", "agents": int(agents), "device": "auto", "videos": []}
-    if stages:
-        doc["stages"] = stages
+    doc = project_document(agents, [], device="auto", stages=stages or None)
     if yaml_path.is_file():
         try:
             old = yaml.safe_load(yaml_path.read_text()) or {}
@@ -409,20 +398,25 @@ def write_project(
     sources = _read_sources(out / "sources.csv", keep=lambda vid: vid not in new_ids)
 
     for v in videos:
-        entry: dict[str, Any] = {"id": v.id, "path": _yaml_path(v.path, out), "split": v.split}
-        if v.frames is not None:
-            entry["frames"] = [int(v.frames[0]), int(v.frames[1])]
-        if v.fps is not None:
-            entry["fps"] = float(v.fps)
+        labels = keypoints = None
         if v.labels is not None:
-            p = out / "labels" / f"{v.id}.parquet"
-            write_table(p, v.labels, LABELS)
-            entry["labels"] = _yaml_path(p, out)
+            labels = write_table(out / "labels" / f"{v.id}.parquet", v.labels, LABELS)
         if v.keypoints is not None:
-            p = out / "gt" / f"{v.id}.keypoints.parquet"
-            write_table(p, v.keypoints, KEYPOINTS_GT)
-            entry["keypoints_gt"] = _yaml_path(p, out)
-        entries.append(entry)
+            keypoints = write_table(
+                out / "gt" / f"{v.id}.keypoints.parquet", v.keypoints, KEYPOINTS_GT
+            )
+        entries.append(
+            video_entry(
+                out,
+                v.id,
+                v.path,
+                v.split,
+                frames=v.frames,
+                fps=v.fps,
+                labels=labels,
+                keypoints_gt=keypoints,
+            )
+        )
         sources.append({"video_id": v.id, "source": v.source})
     doc["videos"] = entries
 
@@ -433,12 +427,12 @@ def write_project(
     with atomic_path(out / "sources.csv") as tmp:
         tmp.write_text(buf.getvalue())
 
-    lines = ["# bkind-multi project written by `bkind import`."]
-    lines += [f"# {h}" for h in header]
-    lines.append("# Video ids -> source files and sequence names: sources.csv")
-    text = "\n".join(lines) + "\n" + yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
-    with atomic_path(yaml_path) as tmp:
-        tmp.write_text(text)
+    header = [
+        "bkind-multi project written by `bkind import`.",
+        *header,
+        "Video ids -> source files and sequence names: sources.csv",
+    ]
+    write_project_file(yaml_path, doc, header)
     log.info("wrote %s (%d videos)", yaml_path, len(entries))
     return yaml_path
 
