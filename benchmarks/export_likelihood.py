@@ -9,7 +9,7 @@ when its confidence is >= the threshold). The table gives, per project:
 
 * the share of points kept by the raw softmax peak (the heatmaps table's ``confidence``, what
   the exports carried before) and by the exported likelihood
-  (:func:`pipeline.formats.export_likelihood`);
+  (:func:`pipeline.formats.pose.export_likelihood`);
 * the share the tool calls confident (its heatmap's widest standard deviation at most 0.739
   times the tolerance of a tenth of a body length: the same points as likelihood >= 0.6) and
   how many of those the filter keeps;
@@ -44,7 +44,7 @@ def main() -> int:
 
     from bkind.commands.export import body_length, export_video
     from bkind.project import Runner, load_project
-    from pipeline.formats import LIKELIHOOD_TOLERANCE
+    from pipeline.formats.pose import LIKELIHOOD_TOLERANCE
     from pipeline.store import read_table
 
     rows = []

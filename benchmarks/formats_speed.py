@@ -37,10 +37,10 @@ def main() -> int:
     )
     args = parser.parse_args()
 
-    from pipeline.formats import Pose
     from pipeline.formats.calms21 import import_calms21
     from pipeline.formats.dlc import write_dlc
     from pipeline.formats.overlay_video import write_overlay
+    from pipeline.formats.pose import Pose
     from pipeline.formats.sleap import import_sleap, read_sleap, select_tracks, write_analysis_h5
 
     rows = []

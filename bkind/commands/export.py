@@ -14,7 +14,7 @@ keypoints at rows ``start..stop-1`` and NaN before, so that they land on the rig
 file that ``video_path`` names. The overlay video shows the range only.
 
 The likelihood (DeepLabCut) and point score (SLEAP) is
-:func:`pipeline.formats.export_likelihood`: the chance that the keypoint lies within a tenth
+:func:`pipeline.formats.pose.export_likelihood`: the chance that the keypoint lies within a tenth
 of a body length of the reported point, from the heatmap's spread; 0.6 and above (the
 ecosystem's usual threshold) is what bkind-multi calls confident. The heatmaps table keeps the
 raw softmax peak as ``confidence``.
@@ -64,7 +64,7 @@ def export_video(project, video, fmt: str, out_dir: Path, stages=None) -> Path:
         the tracks that give the body length of the likelihood.
     """
     from bkind.project import Runner
-    from pipeline.formats import Pose, export_likelihood, pose_from_table
+    from pipeline.formats.pose import Pose, export_likelihood, pose_from_table
     from pipeline.runner import RunError
     from pipeline.store import read_table
 
@@ -115,7 +115,7 @@ def export_video(project, video, fmt: str, out_dir: Path, stages=None) -> Path:
 def body_length(runner, video) -> float:
     """The animals' body length in ``video`` (pixels): the median mask major axis of its tracks.
 
-    It sets the scale of the exported likelihood (:func:`pipeline.formats.export_likelihood`).
+    It sets the scale of the exported likelihood (:func:`pipeline.formats.pose.export_likelihood`).
     """
     import numpy as np
 

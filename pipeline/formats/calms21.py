@@ -29,18 +29,21 @@ import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.formats import (
-    FormatError,
+from pipeline.formats.importing import (
     ImportedVideo,
-    Pose,
     sanitize_video_id,
     video_stem_matches,
     write_project,
 )
+from pipeline.formats.pose import FormatError, Pose
 from pipeline.labels import labels_table
+
+if TYPE_CHECKING:
+    import argparse
 
 log = logging.getLogger(__name__)
 
@@ -257,3 +260,8 @@ def import_calms21(
         "(unlabelled frames are 'other').",
     ]
     return write_project(out_dir, videos, agents=2, stages=PAPER_STAGES, header=header)
+
+
+def run_import(args: argparse.Namespace) -> Path:
+    """``bkind import calms21`` (:data:`pipeline.formats.IMPORTS`): :func:`import_calms21`."""
+    return import_calms21(args.src, args.out, args.videos, args.skip_missing_videos)

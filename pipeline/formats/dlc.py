@@ -30,12 +30,17 @@ import csv
 import logging
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pipeline.errors import MissingDependencyError
-from pipeline.formats import FormatError, Pose, import_pose, require_file, unique_names
+from pipeline.formats.importing import import_pose, pose_split, require_file, unique_names
+from pipeline.formats.pose import FormatError, Pose
 from pipeline.store import atomic_path
+
+if TYPE_CHECKING:
+    import argparse
 
 log = logging.getLogger(__name__)
 
@@ -220,7 +225,8 @@ def import_dlc(
     stages
         Stage settings for a new project.
     test_fraction
-        Cut the video into a train and a test part (see :func:`pipeline.formats.import_pose`).
+        Cut the video into a train and a test part (see
+        :func:`pipeline.formats.importing.import_pose`).
 
     Returns
     -------
@@ -238,4 +244,16 @@ def import_dlc(
         stages,
         "DeepLabCut",
         test_fraction=test_fraction,
+    )
+
+
+def run_import(args: argparse.Namespace) -> Path:
+    """``bkind import dlc`` (:data:`pipeline.formats.IMPORTS`): :func:`import_dlc`."""
+    return import_dlc(
+        args.src,
+        args.video,
+        args.out,
+        args.video_id,
+        pose_split(args),
+        test_fraction=args.test_fraction,
     )

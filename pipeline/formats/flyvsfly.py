@@ -40,19 +40,21 @@ import logging
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from pipeline.formats import (
-    FormatError,
+from pipeline.formats.importing import (
     ImportedVideo,
-    Pose,
     sanitize_video_id,
     video_stem_matches,
     write_project,
 )
+from pipeline.formats.pose import FormatError, Pose
 from pipeline.labels import labels_table
+
+if TYPE_CHECKING:
+    import argparse
 
 log = logging.getLogger(__name__)
 
@@ -396,3 +398,8 @@ def import_flyvsfly(
         f"Behaviours: {', '.join(sorted(all_behs)) or 'none'} (unlabelled frames are 'other').",
     ]
     return write_project(out_dir, videos, agents=n_agents, stages=PAPER_STAGES, header=header)
+
+
+def run_import(args: argparse.Namespace) -> Path:
+    """``bkind import flyvsfly`` (:data:`pipeline.formats.IMPORTS`): :func:`import_flyvsfly`."""
+    return import_flyvsfly(args.src, args.out, args.split, args.skip_missing_videos)

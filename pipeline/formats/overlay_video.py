@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.formats import Pose
+from pipeline.formats.pose import Pose
 from pipeline.progress import progress
 from pipeline.store import atomic_path
 

@@ -37,12 +37,17 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pipeline.errors import MissingDependencyError
-from pipeline.formats import FormatError, Pose, import_pose, require_file, unique_names
+from pipeline.formats.importing import import_pose, pose_split, require_file, unique_names
+from pipeline.formats.pose import FormatError, Pose
 from pipeline.store import atomic_path
+
+if TYPE_CHECKING:
+    import argparse
 
 log = logging.getLogger(__name__)
 
@@ -291,7 +296,8 @@ def import_sleap(
     stages
         Stage settings for a new project.
     test_fraction
-        Cut the video into a train and a test part (see :func:`pipeline.formats.import_pose`).
+        Cut the video into a train and a test part (see
+        :func:`pipeline.formats.importing.import_pose`).
 
     Returns
     -------
@@ -302,4 +308,17 @@ def import_sleap(
     pose = select_tracks(read_sleap(src), agents, str(src))
     return import_pose(
         pose, src, video, out_dir, video_id, split, stages, "SLEAP", test_fraction=test_fraction
+    )
+
+
+def run_import(args: argparse.Namespace) -> Path:
+    """``bkind import sleap`` (:data:`pipeline.formats.IMPORTS`): :func:`import_sleap`."""
+    return import_sleap(
+        args.src,
+        args.video,
+        args.out,
+        args.video_id,
+        pose_split(args),
+        args.agents,
+        test_fraction=args.test_fraction,
     )

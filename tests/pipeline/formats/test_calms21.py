@@ -10,8 +10,8 @@ import pytest
 import yaml
 
 from bkind.cli import main
-from pipeline.formats import FormatError
 from pipeline.formats.calms21 import KEYPOINT_NAMES, PAPER_STAGES, import_calms21, read_calms21
+from pipeline.formats.pose import FormatError
 from tests.pipeline.formats.conftest import (
     CALMS21_VOCAB,
     calms21_sequence,

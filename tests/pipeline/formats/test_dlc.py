@@ -8,8 +8,8 @@ import pytest
 import yaml
 
 from bkind.cli import main
-from pipeline.formats import FormatError, Pose
 from pipeline.formats.dlc import pose_to_frame, read_dlc, write_dlc
+from pipeline.formats.pose import FormatError, Pose
 
 SCORER = "DLC_dlcrnetms5_miceMay1shuffle1_200000"
 

@@ -15,9 +15,9 @@ import yaml
 from bkind.cli import main
 from bkind.commands.export import export_video
 from bkind.project import Runner, load_project
-from pipeline.formats import pose_from_table
 from pipeline.formats.dlc import write_dlc
 from pipeline.formats.overlay_video import PALETTE, write_overlay
+from pipeline.formats.pose import pose_from_table
 from pipeline.formats.sleap import write_analysis_h5
 from pipeline.stage import Artifact, Stage
 from pipeline.store import read_table
@@ -121,7 +121,7 @@ def test_overlay_video_draws_each_agent_in_its_colour(tmp_path):
     xy[:, 0, 0] = (16, 24)
     xy[:, 1, 0] = (48, 24)
     xy[3, 1] = np.nan  # agent 2 absent in frame 3: nothing drawn there
-    from pipeline.formats import Pose
+    from pipeline.formats.pose import Pose
 
     out = write_overlay(
         frames, Pose(xy, ["kp0"], ["agent1", "agent2"]), tmp_path / "o.mp4", radius=5
@@ -258,7 +258,7 @@ def test_export_cli_without_keypoints_fails_cleanly(tmp_path):
 
 
 def test_pose_from_table_orders_and_rejects_bad_tables():
-    from pipeline.formats import FormatError
+    from pipeline.formats.pose import FormatError
 
     df = heatmaps_table().to_pandas()
     pose = pose_from_table(df.sample(frac=1.0, random_state=0))  # row order does not matter
@@ -397,7 +397,7 @@ def test_exported_likelihood_keeps_the_confident_points_at_the_ecosystems_thresh
 
 
 def test_export_likelihood_is_the_mass_within_a_tenth_of_a_body_length():
-    from pipeline.formats import export_likelihood
+    from pipeline.formats.pose import export_likelihood
 
     # isotropic: exactly the Gaussian's mass within r = 0.1 * 50 = 5 px
     assert export_likelihood(4.0, 4.0, 0.0, 50.0) == pytest.approx(1 - np.exp(-25 / 8))

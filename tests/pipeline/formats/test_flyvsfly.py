@@ -9,8 +9,8 @@ import scipy.io
 import yaml
 
 from bkind.cli import main
-from pipeline.formats import FormatError
 from pipeline.formats.flyvsfly import PAPER_STAGES, import_flyvsfly, read_actions, read_track
+from pipeline.formats.pose import FormatError
 from tests.pipeline.formats.conftest import (
     FLYTRACKER_NAMES,
     cell,

@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from bkind.cli import main
-from pipeline.formats import FormatError, Pose
+from pipeline.formats.pose import FormatError, Pose
 from pipeline.formats.sleap import (
     import_sleap,
     read_analysis_h5,
