@@ -162,6 +162,8 @@ STAGE = Stage(
         "evaluation.regression",
         "evaluation.report",
         "evaluation.mask_quality",
+        "pipeline.keypoints_gt",
+        "pipeline.labels",
     ),
     inputs=_inputs,
     needs=_needs,
@@ -198,7 +200,7 @@ def _thresholds(ctx, trained: list[str], behaviours: list[str]) -> dict[int, obj
 
 def _test_labels(ctx) -> dict[str, object]:
     """The labels of every labelled test video (video id -> labels frame)."""
-    from stages.classify import read_labels
+    from pipeline.labels import read_labels
 
     return {v.id: read_labels(v) for v in ctx.videos if v.split == "test" and v.labels is not None}
 
@@ -210,7 +212,7 @@ def _vocabulary(trained: list[str], labels: dict, notes: list[str]) -> list[str]
     it is scored with probability 0 (its AP is then its share of the test frames) and the
     report says so, rather than silently dropping its frames.
     """
-    from evaluation.metrics import behaviour_vocabulary
+    from pipeline.labels import behaviour_vocabulary
 
     names = {str(b) for df in labels.values() for b in df["behavior"]}
     unseen = sorted(names - set(trained))
@@ -254,22 +256,12 @@ def _classification(ctx, notes: list[str]):
 
     from classifiers.validation import decide
     from evaluation.bouts import BOUT_COLUMNS, bout_scores, bouts_frame, drop_short_bouts, smooth
-    from evaluation.metrics import (
-        OTHER,
-        confusion,
-        labels_to_targets,
-        mean_std,
-        metrics_frame,
-        pr_curve,
-        score_seeds,
-    )
+    from evaluation.metrics import confusion, mean_std, metrics_frame, pr_curve, score_seeds
     from evaluation.report import Ethogram
-    from pipeline.config import stage_config
-    from stages.classify import RESERVED
-    from stages.classify import STAGE as CLASSIFY
+    from pipeline.labels import OTHER, RESERVED, labels_to_targets
 
     cfg = ctx.config
-    multilabel = stage_config(ctx.project, CLASSIFY).multilabel
+    multilabel = ctx.upstream_config("classify").multilabel
     test_labels = _test_labels(ctx)
     trained, behaviours, seeds, thresholds, other = None, None, None, {}, None
     truth, probs, decisions, ethograms, bouts = [], {}, {}, [], []
@@ -403,17 +395,6 @@ def _frame_size(v: VideoSpec) -> tuple[int, int]:
     return info.width, info.height
 
 
-def _read_gt(v: VideoSpec):
-    from pipeline.store import read_table
-
-    df = read_table(v.keypoints_gt).to_pandas()
-    if "video_id" in df.columns:
-        df = df[df["video_id"].astype(str) == v.id]
-    if df.empty:
-        raise BkindError(f"{v.keypoints_gt}: no ground-truth keypoints for video {v.id!r}")
-    return df
-
-
 def _within_video(gt, tracks, v: VideoSpec, notes: list[str]):
     """The ground-truth rows of frames the video has (one tracks row per frame and agent).
 
@@ -481,6 +462,7 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
         mask_ellipse_inputs,
         match_gt_agents,
     )
+    from pipeline.keypoints_gt import read_keypoints_gt
 
     gt_videos = [v for v in ctx.videos if v.keypoints_gt is not None]
     if not any(v.split == "train" for v in gt_videos) or not any(
@@ -491,7 +473,7 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
             "test videos: skipped"
         )
         return []
-    gts = {v.id: _read_gt(v) for v in gt_videos}
+    gts = {v.id: read_keypoints_gt(v.keypoints_gt, v.id) for v in gt_videos}
     agents = list(range(1, ctx.project.agents + 1))
     tracks = {v.id: ctx.read_frame("segment", "tracks", v.id) for v in gt_videos}
     for v in gt_videos:
