@@ -8,18 +8,22 @@ comment lines, then the keys in the order given (``workdir``, ``agents``, ``devi
 written atomically. :func:`video_entry` builds one entry of ``videos`` with its paths
 relative to the file's folder where they lie inside it (:func:`relative_path`), so that a
 project folder can be moved as a whole. :func:`pipeline.config.load_project` reads and
-checks what is written here.
+checks what is written here; :func:`add_video` adds one video to an existing file and keeps
+its comments.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import logging
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from pipeline.store import atomic_write_bytes
+from pipeline.store import atomic_path, atomic_write_bytes
+
+log = logging.getLogger(__name__)
 
 
 def relative_path(path: str | Path, base: Path) -> str:
@@ -118,3 +122,59 @@ def write_project_file(path: str | Path, doc: dict[str, Any], header: Sequence[s
     text = "".join(f"# {line}\n" for line in header)
     text += yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
     return atomic_write_bytes(path, text.encode())
+
+
+def add_video(
+    path: Path, entry: dict[str, Any], check: Callable[[Path], None] | None = None
+) -> None:
+    """Append ``entry`` to the ``videos`` list of the project file ``path``, atomically.
+
+    The entry is added to the file's text, so its comments and layout are kept; where that
+    cannot be done exactly (a flow-style list, an unusual layout) the file is written again
+    from its data, without comments, and a warning says so. ``check(candidate)`` is called
+    on the new file before it replaces the old one (in the same folder, so relative paths
+    resolve alike): whatever it raises leaves the project file unchanged.
+
+    ``bkind predict`` adds its new video with this.
+    """
+    from pipeline.config import read_yaml
+
+    text = path.read_text(encoding="utf-8")
+    doc = read_yaml(path)
+    expected = {**doc, "videos": [*doc["videos"], entry]}
+    new = _append_entry_text(text, entry)
+    if new is None or yaml.safe_load(new) != expected:
+        log.warning("%s: rewriting the project file from its data: its comments are lost", path)
+        new = yaml.safe_dump(expected, sort_keys=False)
+    with atomic_path(path) as tmp:
+        tmp.write_text(new, encoding="utf-8")
+        if check is not None:
+            check(tmp)
+
+
+def _append_entry_text(text: str, entry: dict[str, Any]) -> str | None:
+    """``text`` with ``entry`` inserted after the last item of its block ``videos`` list."""
+    root = yaml.compose(text)
+    if not isinstance(root, yaml.MappingNode):
+        return None
+    for key, value in root.value:
+        if key.value != "videos" or not isinstance(value, yaml.SequenceNode):
+            continue
+        if value.flow_style or not value.value:
+            return None
+        indent = " " * value.start_mark.column  # the column of the items' dashes
+        item = yaml.safe_dump([entry], sort_keys=False, default_flow_style=False)
+        item = "".join(indent + line for line in item.splitlines(keepends=True))
+        lines = text.splitlines(keepends=True)
+        end = value.value[-1].end_mark
+        # A block ends where the next token starts: the start of a later line, or the end
+        # of the text (whose last line may lack its newline).
+        at = end.line if end.column == 0 else end.line + 1
+        first = value.value[-1].start_mark.line + 1
+        while at > first and lines[at - 1].strip()[:1] in ("", "#"):
+            at -= 1  # blank and comment lines after the list belong to what follows
+        head = "".join(lines[:at])
+        if head and not head.endswith("\n"):
+            head += "\n"
+        return head + item + "".join(lines[at:])
+    return None

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -36,72 +35,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def add_video_to_project_file(
-    path: Path, entry: dict[str, Any], check: Callable[[Path], None] | None = None
-) -> None:
-    """Append ``entry`` to the ``videos`` list of the project file ``path``, atomically.
-
-    The entry is added to the file's text, so its comments and layout are kept; where that
-    cannot be done exactly (a flow-style list, an unusual layout) the file is written again
-    from its data, without comments, and a warning says so. ``check(candidate)`` is called
-    on the new file before it replaces the old one (in the same folder, so relative paths
-    resolve alike): whatever it raises leaves the project file unchanged.
-
-    A stand-in for the shared project-file writer of :mod:`pipeline`; only this function
-    writes project files here.
-    """
-    import yaml
-
-    from pipeline.config import read_yaml
-    from pipeline.store import atomic_path
-
-    text = path.read_text(encoding="utf-8")
-    doc = read_yaml(path)
-    expected = {**doc, "videos": [*doc["videos"], entry]}
-    new = _append_entry_text(text, entry)
-    if new is None or yaml.safe_load(new) != expected:
-        log.warning("%s: rewriting the project file from its data: its comments are lost", path)
-        new = yaml.safe_dump(expected, sort_keys=False)
-    with atomic_path(path) as tmp:
-        tmp.write_text(new, encoding="utf-8")
-        if check is not None:
-            check(tmp)
-
-
-def _append_entry_text(text: str, entry: dict[str, Any]) -> str | None:
-    """``text`` with ``entry`` inserted after the last item of its block ``videos`` list."""
-    import yaml
-
-    root = yaml.compose(text)
-    if not isinstance(root, yaml.MappingNode):
-        return None
-    for key, value in root.value:
-        if key.value != "videos" or not isinstance(value, yaml.SequenceNode):
-            continue
-        if value.flow_style or not value.value:
-            return None
-        indent = " " * value.start_mark.column  # the column of the items' dashes
-        item = yaml.safe_dump([entry], sort_keys=False, default_flow_style=False)
-        item = "".join(indent + line for line in item.splitlines(keepends=True))
-        lines = text.splitlines(keepends=True)
-        end = value.value[-1].end_mark
-        # A block ends where the next token starts: the start of a later line, or the end
-        # of the text (whose last line may lack its newline).
-        at = end.line if end.column == 0 else end.line + 1
-        first = value.value[-1].start_mark.line + 1
-        while at > first and lines[at - 1].strip()[:1] in ("", "#"):
-            at -= 1  # blank and comment lines after the list belong to what follows
-        head = "".join(lines[:at])
-        if head and not head.endswith("\n"):
-            head += "\n"
-        return head + item + "".join(lines[at:])
-    return None
-
-
 def _entry(project, args: argparse.Namespace) -> tuple[dict[str, Any] | None, str]:
     """The new video entry (None when the video is already in the project) and its id."""
     from pipeline.errors import BkindError
-    from pipeline.formats import sanitize_video_id
+    from pipeline.formats.importing import sanitize_video_id
+    from pipeline.project_file import video_entry
 
     where = project.path
     video = Path(args.video).expanduser()
@@ -138,14 +76,7 @@ def _entry(project, args: argparse.Namespace) -> tuple[dict[str, Any] | None, st
             f"{where}: video id {vid!r} is already in the project for {taken[vid].path}; give "
             "the new video another id with --id"
         )
-    try:
-        shown = video.relative_to(where.parent.resolve()).as_posix()
-    except ValueError:
-        shown = str(video)
-    entry: dict[str, Any] = {"id": vid, "path": shown, "split": "test"}
-    if args.fps is not None:
-        entry["fps"] = args.fps
-    return entry, vid
+    return video_entry(where.parent, vid, video, "test", fps=args.fps), vid
 
 
 def check_no_training(runner, video_id: str, shown: str) -> None:
@@ -185,6 +116,7 @@ def check_no_training(runner, video_id: str, shown: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from bkind.project import Runner, load_project
     from pipeline.errors import BkindError
+    from pipeline.project_file import add_video
 
     project = load_project(args.project)
     shown = args.project
@@ -200,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
     if entry is None:
         check(project.path)
     else:
-        add_video_to_project_file(project.path, entry, check=check)
+        add_video(project.path, entry, check=check)
         log.info("added video %s (%s) to %s as a test video", vid, entry["path"], shown)
         project = load_project(project.path)
     runner = Runner(project)

@@ -106,12 +106,12 @@ def test_predict_refuses_an_id_of_another_video(tmp_path, toy_stages, capsys):
 def test_predict_writes_the_project_file_from_its_data_when_the_text_cannot_take_the_entry(
     tmp_path, caplog
 ):
-    from bkind.commands.predict import add_video_to_project_file
+    from pipeline.project_file import add_video
 
     path = tmp_path / "project.yaml"
     path.write_text("workdir: w  # comment\nvideos: [{id: a, path: a, split: train}]\n")
     entry = {"id": "b", "path": "b", "split": "test"}
-    add_video_to_project_file(path, entry)
+    add_video(path, entry)
     assert yaml.safe_load(path.read_text())["videos"][-1] == entry
     assert "its comments are lost" in caplog.text
 
@@ -121,7 +121,7 @@ def test_predict_writes_the_project_file_from_its_data_when_the_text_cannot_take
 
     text = path.read_text()
     with pytest.raises(RuntimeError):
-        add_video_to_project_file(path, {**entry, "id": "c"}, check=refuse)
+        add_video(path, {**entry, "id": "c"}, check=refuse)
     assert path.read_text() == text and sorted(p.name for p in tmp_path.iterdir()) == [
         "project.yaml"
     ]
