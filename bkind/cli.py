@@ -21,7 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "status": ("bkind.commands.status", "show which stage x video artifacts are fresh"),
     "check": ("bkind.commands.check", "check a project's files and inputs without running"),
     "export": ("bkind.commands.export", "export discovered keypoints (DeepLabCut, SLEAP, video)"),
-    "import": ("bkind.commands.import_", "import CalMS21, Fly vs. Fly, SLEAP or DeepLabCut data"),
+    "import": ("bkind.commands.import_", "import another tool's keypoints, labels and videos"),
     "submit": ("bkind.commands.submit", "write (and submit) a SLURM array job for a stage"),
 }
 
