@@ -96,6 +96,15 @@ def _type_name(t: Any) -> str:
     return getattr(t, "__name__", str(t))
 
 
+def _alternative_name(t: Any) -> str:
+    """How one alternative of a union reads in an error: a type, ``null`` or a literal's values."""
+    if t is type(None):
+        return "null"
+    if typing.get_origin(t) is Literal:
+        return " or ".join(repr(a) for a in typing.get_args(t))
+    return _type_name(t)
+
+
 def _check_value(value: Any, tp: Any, where: str) -> Any:
     """Check ``value`` against the annotation ``tp``; return it (lists become tuples where asked)."""
     origin = typing.get_origin(tp)
@@ -109,7 +118,7 @@ def _check_value(value: Any, tp: Any, where: str) -> Any:
                 return _check_value(value, alt, where)
             except ProjectError as exc:
                 errors.append(str(exc))
-        names = " or ".join("null" if a is type(None) else _type_name(a) for a in args)
+        names = " or ".join(_alternative_name(a) for a in args)
         raise ProjectError(f"{where}: expected {names}, got {value!r}")
     if tp is type(None):
         if value is None:

@@ -109,6 +109,7 @@ class Cfg:
     sizes: tuple[int, ...] = (1, 2)
     path: str | None = None
     rate: float = 0.5
+    budget: int | Literal["auto"] = "auto"
 
     def validate(self):
         if self.k < 1:
@@ -118,12 +119,17 @@ class Cfg:
 def test_config_from_dict_types_and_ranges():
     c = config_from_dict(Cfg, {"k": 5, "mode": "b", "sizes": [4, 5], "rate": 1}, "f.yaml: s")
     assert c == Cfg(k=5, mode="b", sizes=(4, 5), rate=1.0)
+    assert config_from_dict(Cfg, {"budget": 300}, "x").budget == 300
+    assert config_from_dict(Cfg, {"budget": "auto"}, "x").budget == "auto"
     assert config_from_dict(Cfg, None, "x") == Cfg()
     for data, msg in [
         ({"k": True}, "f.yaml: s.k: expected an integer"),
         ({"mode": "c"}, "s.mode: must be one of 'a', 'b'"),
         ({"sizes": [1, "x"]}, "s.sizes[1]: expected an integer"),
         ({"path": 3}, "s.path: expected str or null"),
+        ({"budget": "many"}, "s.budget: expected int or 'auto', got 'many'"),
+        ({"budget": 2.5}, "s.budget: expected int or 'auto', got 2.5"),
+        ({"budget": True}, "s.budget: expected int or 'auto', got True"),
         ({"k": 0}, "f.yaml: s: k: must be >= 1"),
     ]:
         with pytest.raises(ProjectError) as exc:
