@@ -21,7 +21,13 @@ Artifacts (in ``<workdir>/discover/``):
     The loss curve and one keypoint overlay per epoch.
 
 Intermediate checkpoints live in ``discover/checkpoints/`` while training; they are not
-artifacts, so they do not affect freshness, and they are removed when training completes.
+artifacts, so they do not affect freshness, and they are removed when training completes,
+except after a ``minutes`` stop (a re-run with a larger limit continues from them).
+
+The budget: ``steps: auto`` trains the epoch schedule on CUDA and at most 600 steps of it on a
+CPU (:data:`CPU_STEPS`, :meth:`DiscoverConfig.total_steps`); the manifest's ``info`` records the
+budget asked for, the resolved ``total_steps``, the ``steps`` run, ``wall_seconds`` and
+``stopped_by`` (``steps`` or ``minutes``).
 """
 
 from __future__ import annotations
@@ -55,6 +61,13 @@ HISTORY_COLUMNS = tuple(HISTORY_SCHEMA.names)
 # Fields that change how training is carried out but not its result: a checkpoint written
 # under different values of these can still be resumed.
 NON_MATH_FIELDS = ("workers", "cache_mb", "checkpoint_every", "overlay_samples")
+
+CPU_STEPS = 600
+"""The most steps ``steps: auto`` trains on a CPU: the budget of the CPU recipe in BENCHMARKS.md,
+"Real fly videos" (``benchmarks/real_flies.py``: 3 epochs of 200 steps, batch 16, 64 px
+heading-aligned crops), at which the trained keypoints were 32% (centered_pair) and 91%
+(fly_pair_3000) below the mask-centroid %-MSE and below the untrained control (1.8 and 11 CPU
+minutes with the segment import and heatmaps, 1 torch thread)."""
 
 
 @dataclass(frozen=True)
@@ -201,8 +214,28 @@ class DiscoverConfig:
 
     Training
     --------
+    steps
+        The training budget in optimiser steps. A number: exactly that many steps, in
+        ``ceil(steps / steps_per_epoch)`` epochs (the last one possibly short); ``epochs`` is then
+        not used. ``auto`` (default): the epoch schedule ``epochs x steps_per_epoch`` (the
+        paper's, 15 epochs), on a CPU at most :data:`CPU_STEPS` (600) of it. 600 steps is the
+        CPU recipe that BENCHMARKS.md measured on the real fly videos ("Real flies"); the full
+        schedule of a 6-video project took about an hour on 2 cores. The cap is
+        ``min(epochs x steps_per_epoch, 600)`` rather than a flat 600 so that a shorter
+        schedule set with ``epochs`` and ``steps_per_epoch`` (the demo's 5 x 60, a test's
+        2 x 5) keeps its number of steps on every device; for more steps on a CPU, set
+        ``steps``. The manifest records the budget asked for, the resolved total, the steps run
+        and what stopped training.
+    minutes
+        A wall-time limit on training (the training loop, summed over an interrupted run and
+        its resumption): training stops at the first step boundary after it, and the model is
+        saved and the stage completes as usual, with ``stopped_by: minutes`` in the manifest (a
+        plain re-run finds it fresh). Its checkpoint is kept, so a re-run with a larger
+        ``minutes`` (or none) continues from where it stopped. ``None``: no limit.
     epochs, steps_per_epoch
-        Epochs, and steps in each (``None``: one pass over the pairs).
+        Epochs, and steps in each (``None``: one pass over the pairs). Under ``steps: auto``
+        they make the budget; epochs always count ``steps_per_epoch`` steps (the curriculum,
+        the pair order of an epoch and the overlays follow them).
     batch_size, lr, weight_decay, schedule, warmup_steps
         Adam with this learning rate and L2 weight decay; ``constant`` or ``cosine`` decay after a
         linear warm-up.
@@ -264,6 +297,8 @@ class DiscoverConfig:
     augment_rotate: float = 15.0
     augment_brightness: float = 0.2
 
+    steps: int | Literal["auto"] = "auto"
+    minutes: float | None = None
     epochs: int = 15
     steps_per_epoch: int | None = None
     batch_size: int = 16
@@ -290,6 +325,26 @@ class DiscoverConfig:
     def gaps(self) -> tuple[int, ...]:
         """The frame gaps as a tuple."""
         return (self.frame_gap,) if isinstance(self.frame_gap, int) else tuple(self.frame_gap)
+
+    def total_steps(self, steps_per_epoch: int, device: str) -> int:
+        """The training budget in steps, ``steps`` resolved for ``device``.
+
+        Parameters
+        ----------
+        steps_per_epoch
+            Steps in an epoch (``steps_per_epoch``, or one pass over the training pairs).
+        device
+            ``cpu`` or ``cuda``.
+
+        Returns
+        -------
+        ``steps`` when it is a number; for ``auto``, ``epochs x steps_per_epoch``, on a CPU at
+        most :data:`CPU_STEPS`.
+        """
+        if self.steps != "auto":
+            return self.steps
+        schedule = self.epochs * steps_per_epoch
+        return schedule if device == "cuda" else min(schedule, CPU_STEPS)
 
     def validate(self) -> None:
         """Range checks that involve values, not just types (raises ``ValueError``)."""
@@ -325,6 +380,11 @@ class DiscoverConfig:
         need(
             self.equivariance_rotations in (1, 2, 3),
             f"equivariance_rotations: must be 1, 2 or 3, got {self.equivariance_rotations}",
+        )
+        need(self.steps == "auto" or self.steps >= 1, f"steps: must be >= 1, got {self.steps}")
+        need(
+            self.minutes is None or self.minutes > 0,
+            f"minutes: must be positive, got {self.minutes}",
         )
         need(self.epochs >= 1, f"epochs: must be >= 1, got {self.epochs}")
         need(

@@ -1,12 +1,12 @@
 """The trainer's files: the resumable checkpoint and the final ``model.pt``.
 
 Checkpoints (``<out_dir>/checkpoints/last.pt``, :func:`checkpoint_state`) hold the model,
-optimiser, grad-scaler and torch random states, the step, the training seconds and the history
-so far. They hold only tensors and plain containers and load with
+optimiser, grad-scaler and torch random states, the step, the training and wall seconds and the
+history so far. They hold only tensors and plain containers and load with
 ``torch.load(..., weights_only=True)`` (:func:`load_checkpoint`). One is resumed only when its
-key (:func:`resume_key`: the config less :data:`stages.discover.NON_MATH_FIELDS`, and less
-``epochs`` under a constant learning rate, plus the data fingerprint) matches
-(:func:`resumable`).
+key (:func:`resume_key`: the config less :data:`stages.discover.NON_MATH_FIELDS` and the budget
+settings, plus the resolved total of steps unless the learning rate is constant, plus the data
+fingerprint) matches (:func:`resumable`).
 
 ``model.pt`` (:func:`model_file`) holds the trained weights, the resolved model config and the
 training facts; :func:`stages.discover.inference.load_model` reads it.
@@ -38,13 +38,27 @@ def json_config(cfg: DiscoverConfig) -> dict[str, Any]:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
-def resume_key(cfg: DiscoverConfig, fingerprint: str) -> str:
-    """Hash of everything that determines the training trajectory."""
+def resume_key(cfg: DiscoverConfig, fingerprint: str, total: int) -> str:
+    """Hash of everything that determines the training trajectory.
+
+    Parameters
+    ----------
+    cfg
+        The stage config.
+    fingerprint
+        The training data's fingerprint.
+    total
+        The resolved budget (:meth:`DiscoverConfig.total_steps`). The budget settings
+        (``steps``, ``minutes``, ``epochs``) count only through it: ``steps: auto`` resolves
+        differently on a CPU and on CUDA, and ``minutes`` only says where to stop. Under a
+        constant learning rate the total does not shape the steps either, so a longer budget
+        continues the same run; under ``cosine`` it sets the decay and is part of the key.
+    """
     d = json_config(cfg)
-    for k in NON_MATH_FIELDS:
-        d.pop(k, None)
-    if cfg.schedule == "constant":
-        d.pop("epochs")  # more epochs under a constant rate simply continue the same run
+    for k in (*NON_MATH_FIELDS, "steps", "minutes", "epochs"):
+        d.pop(k)
+    if cfg.schedule != "constant":
+        d["total_steps"] = total
     return hash_text(canonical_json([d, fingerprint]))
 
 
@@ -79,9 +93,14 @@ def checkpoint_state(
     device: str,
     step: int,
     elapsed: float,
+    wall: float,
     rows: list[dict[str, float]],
 ) -> dict[str, Any]:
-    """The content of a checkpoint after ``step`` optimiser steps (``rows``: their history)."""
+    """The content of a checkpoint after ``step`` optimiser steps (``rows``: their history).
+
+    ``elapsed`` is the seconds spent in the steps (the history's ``seconds``), ``wall`` the
+    wall seconds of the training loop so far (what ``minutes`` limits).
+    """
     return {
         "format": CHECKPOINT_FORMAT,
         "key": key,
@@ -91,6 +110,7 @@ def checkpoint_state(
         "rng": _rng_state(device),
         "step": step,
         "elapsed": elapsed,
+        "wall": wall,
         "history": _history_tensors(rows),
         "config": mcfg,
     }
@@ -107,19 +127,21 @@ def restore(
     opt: torch.optim.Optimizer,
     scaler: torch.amp.GradScaler,
     device: str,
-) -> tuple[int, float, list[dict[str, float]]]:
+) -> tuple[int, float, float, list[dict[str, float]]]:
     """Load a checkpoint's states into ``net``, ``opt``, ``scaler`` and torch's generators.
 
     Returns
     -------
-    The steps taken, the training seconds and the history rows so far.
+    The steps taken, the training seconds, the wall seconds and the history rows so far.
     """
     net.load_state_dict(ck["model"])
     opt.load_state_dict(ck["optimizer"])
     if ck.get("scaler"):
         scaler.load_state_dict(ck["scaler"])
     _set_rng_state(ck["rng"], device)
-    return int(ck["step"]), float(ck["elapsed"]), _history_rows(ck["history"])
+    # A checkpoint written before the wall time was kept counts its step seconds instead.
+    wall = float(ck.get("wall", ck["elapsed"]))
+    return int(ck["step"]), float(ck["elapsed"]), wall, _history_rows(ck["history"])
 
 
 def save_checkpoint(path: Path, obj: dict[str, Any]) -> None:

@@ -15,7 +15,8 @@ global batch (:func:`stages.discover.losses.compute_losses`). Rank 0 alone write
 pictures and the history; every rank waits for a checkpoint to be on disk before going on, and
 on resume every rank loads the same checkpoint. Every rank keeps the same torch random state
 (dropout masks repeat across ranks), so the one state that rank 0 checkpoints resumes every
-rank exactly.
+rank exactly. The ``minutes`` limit is decided by all ranks together (:func:`any_rank`), so
+they stop at the same step.
 """
 
 from __future__ import annotations
@@ -165,3 +166,18 @@ def global_values(terms: dict[str, torch.Tensor], world_size: int) -> dict[str, 
         dist.all_reduce(local)
         local = local / world_size
     return dict(zip(names, local.tolist(), strict=True))
+
+
+def any_rank(flag: bool, world_size: int, device: str) -> bool:
+    """Whether ``flag`` is true on any rank: every rank gets the same answer.
+
+    A decision taken from a rank's own clock (the ``minutes`` limit) must be the same on every
+    rank, or one rank would wait forever in a collective that the others have left.
+    """
+    if world_size == 1:
+        return flag
+    import torch.distributed as dist
+
+    t = torch.tensor([float(flag)], device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return bool(t.item())

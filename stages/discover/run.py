@@ -91,12 +91,18 @@ def run(ctx: StageContext) -> None:
         if png.is_file():
             ctx.record_file(png)
     ctx.info.update(result.info)
-    # The final model is written: the intermediate checkpoint has served its purpose, and a
-    # forced re-run must train afresh.
-    shutil.rmtree(ctx.out_dir / "checkpoints", ignore_errors=True)
+    if result.info["stopped_by"] == "minutes":
+        # The run is done (its manifest says where it stopped); the checkpoint stays so that a
+        # re-run with a larger `minutes`, or none, continues from this step.
+        log.info("discover: stopped by minutes: %s", cfg.minutes)
+    else:
+        # The final model is written: the intermediate checkpoint has served its purpose, and
+        # a forced re-run must train afresh.
+        shutil.rmtree(ctx.out_dir / "checkpoints", ignore_errors=True)
     log.info(
-        "discover: %d steps, final loss %.4g, %s reconstruction loss",
+        "discover: %d of %d steps, final loss %.4g, %s reconstruction loss",
         result.info["steps"],
+        result.info["total_steps"],
         result.info["final_loss"],
         result.info["recon_loss"],
     )

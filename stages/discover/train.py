@@ -1,7 +1,9 @@
 """The training loop: Adam on frame pairs, exact resume, history and per-epoch pictures.
 
 :func:`train` builds the model (:func:`build_model`), resumes from a checkpoint when one fits,
-and runs the steps: each batch is moved to the device with its masks, reconstruction target and
+and runs the budget's steps (``steps``, resolved for the device by
+:meth:`~stages.discover.DiscoverConfig.total_steps`, or fewer when the ``minutes`` limit comes
+first) under one progress bar over the whole run, with its ETA: each batch is moved to the device with its masks, reconstruction target and
 target region (:func:`prepare_batch`), the loss is computed, and the optimiser steps at
 :func:`learning_rate`. The loss terms and their weighting are in :mod:`stages.discover.losses`,
 the checkpoint and ``model.pt`` formats in :mod:`stages.discover.checkpoint`, and the
@@ -18,10 +20,11 @@ alone writes into ``out_dir`` (see :mod:`stages.discover.ddp`).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -54,6 +57,7 @@ from stages.discover.data import (
 )
 from stages.discover.ddp import (
     RankSampler,
+    any_rank,
     global_values,
     local_batch_size,
     sync_batchnorm,
@@ -202,10 +206,20 @@ def train(
         it is called on every rank with the same (global) losses, and must behave the same on
         every rank.
     plots
-        Write ``loss.png`` and ``overlays/epoch_NNN.png`` after every epoch (rank 0 only).
+        Write ``loss.png`` and ``overlays/epoch_NNN.png`` after every epoch, and after the last
+        step of a short last epoch or a ``minutes`` stop (rank 0 only).
     resume
         Resume from ``checkpoints/last.pt`` when it was written for the same settings and
         data; ``False`` (``bkind run --force``) trains afresh and overwrites it, readable or not.
+        A resumed run keeps the history, the training seconds and the wall seconds of the
+        checkpoint, so ``minutes`` limits the training of both runs together.
+
+    Returns
+    -------
+    The model, its resolved config, the history and the training facts (``info``, the
+    manifest's): among them the budget asked for (``budget``: ``steps`` and ``minutes``), the
+    resolved ``total_steps``, the ``steps`` run, ``wall_seconds`` and ``stopped_by``
+    (``steps`` or ``minutes``). A ``minutes`` stop writes a checkpoint at the step it stopped.
 
     Under torchrun (``WORLD_SIZE`` > 1) every rank calls this function; see the module
     docstring. Only rank 0 writes into ``out_dir``.
@@ -219,8 +233,10 @@ def train(
     mcfg = model_config(cfg, data, recon_kind)
     n_pairs = len(data.pairs)
     spe = cfg.steps_per_epoch or max(1, n_pairs // cfg.batch_size)
-    total = cfg.epochs * spe
-    key = resume_key(cfg, data.fingerprint)
+    total = cfg.total_steps(spe, device)
+    epochs = math.ceil(total / spe)
+    _log_budget(cfg, spe, total, epochs, device)
+    key = resume_key(cfg, data.fingerprint, total)
     ckpt_path = out_dir / "checkpoints" / "last.pt"
 
     torch.manual_seed(cfg.seed)
@@ -232,7 +248,7 @@ def train(
     scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)
     vgg = VGGPerceptual(vgg_path).to(device) if vgg_path is not None else None
 
-    step, elapsed, rows = _resume(ckpt_path, key, resume, net, opt, scaler, device, total)
+    step, elapsed, wall, rows = _resume(ckpt_path, key, resume, net, opt, scaler, device, total)
     model: nn.Module = net
     if world.enabled:
         # Every rank has loaded the same state (DDP also broadcasts rank 0's parameters).
@@ -244,12 +260,24 @@ def train(
             old.unlink(missing_ok=True)
     dataset = PairDataset(data, cfg)
     overlays: list[Path] = []
+    limit = None if cfg.minutes is None else 60.0 * cfg.minutes
+    origin = time.perf_counter() - wall  # the wall clock of training so far starts here
+
+    def out_of_time() -> bool:
+        if limit is None:
+            return False
+        # the same answer on every rank (each has its own clock)
+        return any_rank(time.perf_counter() - origin >= limit, world.world_size, device)
+
+    # A resumed run may be out of time before its first step.
+    stopped_by = "minutes" if step < total and out_of_time() else "steps"
+    end = step if stopped_by == "minutes" else total
     model.train()
-    while step < total:
-        epoch, start = divmod(step, spe)
-        order = epoch_order(n_pairs, spe * cfg.batch_size, cfg.seed, epoch)
-        loader = _epoch_loader(dataset, order, epoch, start, cfg, world, local_batch, device)
-        for raw in progress(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", total=spe - start):
+    batches = _batches(dataset, n_pairs, spe, step, end, cfg, world, local_batch, device)
+    with contextlib.closing(
+        progress(batches, desc="discover", total=total, initial=step, unit="step")
+    ) as bar:
+        for epoch, raw in bar:
             t0 = time.perf_counter()
             batch = prepare_batch(raw, cfg, data, device)
             values = _optimizer_step(
@@ -266,12 +294,17 @@ def train(
                     "seconds": elapsed,
                 }
             )
-            end_of_epoch = step % spe == 0
+            if step < total and out_of_time():
+                stopped_by = "minutes"
+            end_of_epoch = step % spe == 0 or step == total or stopped_by == "minutes"
             if end_of_epoch or (cfg.checkpoint_every and step % cfg.checkpoint_every == 0):
                 if main:
+                    wall = time.perf_counter() - origin
                     save_checkpoint(
                         ckpt_path,
-                        checkpoint_state(key, mcfg, net, opt, scaler, device, step, elapsed, rows),
+                        checkpoint_state(
+                            key, mcfg, net, opt, scaler, device, step, elapsed, wall, rows
+                        ),
                     )
                 # No rank goes on (and possibly stops) before this step's checkpoint is on disk.
                 barrier()
@@ -279,14 +312,20 @@ def train(
                 overlays.append(_epoch_pictures(rows, net, data, cfg, device, out_dir, epoch))
             if on_step is not None:
                 on_step(step, values)
+            if stopped_by == "minutes":
+                break
+    wall = time.perf_counter() - origin
     if not rows:
         raise RuntimeError("discover: training ran no steps")
     history = pd.DataFrame(rows, columns=list(HISTORY_COLUMNS)).astype(
         {"step": "int64", "epoch": "int32"}
     )
     info = {
+        "budget": {"steps": cfg.steps, "minutes": cfg.minutes},
+        "total_steps": total,
         "steps": step,
-        "epochs": cfg.epochs,
+        "stopped_by": stopped_by,
+        "epochs": epochs,
         "steps_per_epoch": spe,
         "pairs": n_pairs,
         "samples": int(len(data.images)),
@@ -296,6 +335,7 @@ def train(
         "batch_per_process": local_batch,
         "precision": str(dtype).replace("torch.", "") if dtype else "fp32",
         "train_seconds": round(elapsed, 2),
+        "wall_seconds": round(wall, 2),
         "crop_size": data.crop_size,
         "final_loss": float(history["loss"].iloc[-1]),
     }
@@ -312,8 +352,8 @@ def _resume(
     scaler: torch.amp.GradScaler,
     device: str,
     total: int,
-) -> tuple[int, float, list[dict[str, float]]]:
-    """The steps taken, training seconds and history rows to start from (0, 0, none: afresh).
+) -> tuple[int, float, float, list[dict[str, float]]]:
+    """The steps taken, training and wall seconds and history rows to start from (0s: afresh).
 
     Loads ``ckpt_path`` into ``net``, ``opt``, ``scaler`` and torch's generators when ``resume``
     and the checkpoint's ``key`` matches.
@@ -326,11 +366,57 @@ def _resume(
         except ArtifactError as exc:
             raise ArtifactError(f"{exc}; `bkind run --force` trains afresh") from exc
         if resumable(ck, key):
-            step, elapsed, rows = restore(ck, net, opt, scaler, device)
+            step, elapsed, wall, rows = restore(ck, net, opt, scaler, device)
             log.info("resuming from %s at step %d of %d", ckpt_path, step, total)
-            return step, elapsed, rows
+            return step, elapsed, wall, rows
         log.info("ignoring checkpoint %s: written for other settings or data", ckpt_path)
-    return 0, 0.0, []
+    return 0, 0.0, 0.0, []
+
+
+def _log_budget(cfg: DiscoverConfig, spe: int, total: int, epochs: int, device: str) -> None:
+    """Say how many steps the budget resolved to, and warn of a curriculum it never reaches."""
+    schedule = cfg.epochs * spe
+    if cfg.steps == "auto" and total < schedule:
+        log.info(
+            "discover: steps auto on %s: %d steps, not the %d of %d epochs x %d "
+            "(set steps for more)",
+            device,
+            total,
+            schedule,
+            cfg.epochs,
+            spe,
+        )
+    log.info("discover: %d steps, %d epoch(s) of %d steps", total, epochs, spe)
+    if (cfg.separation_weight or cfg.equivariance_weight) and cfg.curriculum_epoch >= epochs:
+        log.warning(
+            "discover: curriculum_epoch %d is past the budget's %d epoch(s); the separation "
+            "and equivariance losses never run",
+            cfg.curriculum_epoch,
+            epochs,
+        )
+
+
+def _batches(
+    dataset: PairDataset,
+    n_pairs: int,
+    spe: int,
+    step: int,
+    end: int,
+    cfg: DiscoverConfig,
+    world: DistInfo,
+    local_batch: int,
+    device: str,
+) -> Iterator[tuple[int, dict[str, torch.Tensor]]]:
+    """(epoch, batch) for steps ``step + 1 .. end``, epoch after epoch (the last may be short)."""
+    while step < end:
+        epoch, start = divmod(step, spe)
+        steps = min(spe, end - epoch * spe)  # this epoch's steps within the budget
+        order = epoch_order(n_pairs, spe * cfg.batch_size, cfg.seed, epoch)
+        order = order[: steps * cfg.batch_size]
+        loader = _epoch_loader(dataset, order, epoch, start, cfg, world, local_batch, device)
+        for raw in loader:
+            yield epoch, raw
+        step = epoch * spe + steps
 
 
 def _epoch_loader(

@@ -175,3 +175,36 @@ def test_force_trains_afresh_and_a_corrupt_checkpoint_is_a_one_line_error(
     assert "\n" not in message
     Runner(project, STAGES).run(force=True)
     assert Runner(project, STAGES).status(DISCOVER, None).state == "fresh"
+
+
+def test_a_minutes_stop_is_a_finished_run_and_a_longer_limit_continues_it(synth_project, caplog):
+    raw = yaml.safe_load(synth_project.read_text())
+    raw["workdir"] = "runs-minutes"
+    raw["stages"]["discover"].update(steps=40, minutes=0.001)  # 60 ms of 40 steps
+    path = synth_project.parent / "minutes.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    project = load_project(path, stages=STAGES)
+    Runner(project, STAGES).run()
+    out = project.workdir / "discover"
+    info = json.loads((out / "manifest.json").read_text())["info"]
+    assert info["stopped_by"] == "minutes" and info["budget"] == {"steps": 40, "minutes": 0.001}
+    assert info["total_steps"] == 40 and 1 <= info["steps"] < 40
+    assert info["wall_seconds"] >= 0.06
+    assert len(pq.read_table(out / "history.parquet")) == info["steps"]
+    assert (out / "checkpoints" / "last.pt").is_file()  # kept for a longer limit
+    runner = Runner(project, STAGES)
+    assert runner.status(DISCOVER, None).state == "fresh" and runner.plan() == []
+
+    raw["stages"]["discover"]["minutes"] = None
+    path.write_text(yaml.safe_dump(raw))
+    project = load_project(path, stages=STAGES)
+    caplog.set_level("INFO", logger="stages.discover.train")
+    Runner(project, STAGES).run()
+    assert f"resuming from {out / 'checkpoints' / 'last.pt'} at step {info['steps']} of 40" in (
+        caplog.text
+    )
+    info = json.loads((out / "manifest.json").read_text())["info"]
+    assert info["stopped_by"] == "steps" and info["steps"] == 40
+    hist = pq.read_table(out / "history.parquet").to_pandas()
+    assert list(hist["step"]) == list(range(1, 41))
+    assert not (out / "checkpoints").exists()
