@@ -172,11 +172,22 @@ def merge(*parts: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
 
 
 def budget(steps: int | None, epochs: int) -> dict[str, dict[str, Any]]:
-    """The discovery budget as stage settings (empty: the project's own)."""
+    """The discovery budget as stage settings (empty: the project's own).
+
+    ``epochs`` epochs of ``ceil(steps / epochs)`` steps, set as a number of ``steps`` so that
+    a CPU runs them all (``steps: auto`` stops at 600 there).
+    """
     if steps is None:
         return {}
     epochs = max(1, min(epochs, steps))
-    return {"discover": {"epochs": epochs, "steps_per_epoch": math.ceil(steps / epochs)}}
+    per_epoch = math.ceil(steps / epochs)
+    return {"discover": {"steps": epochs * per_epoch, "steps_per_epoch": per_epoch}}
+
+
+def trained_steps(workdir: Path) -> int | None:
+    """The discovery steps a row's model trained (its discover manifest), if it has one."""
+    path = workdir / "discover" / "manifest.json"
+    return json.loads(path.read_text())["info"]["steps"] if path.is_file() else None
 
 
 def resolved(project) -> dict[str, dict[str, Any]]:
@@ -327,8 +338,6 @@ def ablations(
                 project, row.changes, out, base, table.reuse
             )
             metrics = read_metrics(workdir)
-            d = settings["discover"]
-            total = None if d["steps_per_epoch"] is None else d["epochs"] * d["steps_per_epoch"]
             results.append(
                 Result(
                     table=name,
@@ -337,7 +346,7 @@ def ablations(
                         f"{s}.{k}={v}" for s, kv in row.changes.items() for k, v in kv.items()
                     ),
                     workdir=str(workdir),
-                    steps=total,
+                    steps=trained_steps(workdir),
                     pct_mse=_number(metrics.get("pct_mse/keypoints")),
                     centroid=_number(metrics.get("pct_mse/mask_centroid")),
                     map_mean=_number(metrics.get("MAP_mean")),

@@ -90,7 +90,7 @@ def main() -> None:
             masking=masking,
             frame_gap=3,
             batch_size=8,
-            epochs=args.epochs,
+            steps=args.epochs * (args.steps // args.epochs),  # every step, on a CPU too
             steps_per_epoch=args.steps // args.epochs,
             curriculum_epoch=1,
             overlay_samples=4,

@@ -346,10 +346,10 @@ def evaluate_video(name: str, args, results: list, parts: dict, consist: dict) -
         "bkind": dict(BKIND),
         "untrained": {**recipe, "lr": 1e-9},
     }
+    per_epoch = max(1, args.steps // args.epochs)
     for v in variants.values():
-        v.update(
-            epochs=args.epochs, steps_per_epoch=max(1, args.steps // args.epochs), seed=args.seed
-        )
+        # a number of steps: a CPU runs them all (steps: auto stops at 600 there)
+        v.update(steps=args.epochs * per_epoch, steps_per_epoch=per_epoch, seed=args.seed)
     heat: dict[str, dict[str, np.ndarray]] = {}
     cpu: dict[str, float] = {}
     seg_cache = None

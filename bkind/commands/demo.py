@@ -30,11 +30,12 @@ DEMO_SYNTH = dict(
 #: CPU-sized stage settings shared by the demo's projects (see the README for the full ones).
 DEMO_STAGES: dict[str, dict[str, Any]] = {
     "segment": {"method": "background"},
-    # The discovery defaults (heading-aligned agent crops at 64 px), at a CPU budget.
+    # The discovery defaults (heading-aligned agent crops at 64 px), at a CPU budget: 300
+    # steps in 5 epochs of 60, on every device (steps: auto would train 5 x 60 as well).
     "discover": {
         "keypoints": 8,
         "frame_gap": 4,
-        "epochs": 5,
+        "steps": 300,
         "steps_per_epoch": 60,
         "curriculum_epoch": 2,
         "overlay_samples": 4,
@@ -54,7 +55,7 @@ VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
 
 QUICK_SYNTH = dict(frames=300, width=128, height=128)
 QUICK_STAGES = {
-    "discover": {"epochs": 2, "steps_per_epoch": 20, "curriculum_epoch": 1},
+    "discover": {"steps": 40, "steps_per_epoch": 20, "curriculum_epoch": 1},
     "classify": {"seeds": [42], "epochs": 2, "channels": [16, 16, 16], "window": 30},
 }
 

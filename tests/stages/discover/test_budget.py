@@ -169,3 +169,16 @@ def test_the_progress_bar_shows_an_eta_after_a_resume(monkeypatch):
         time.sleep(0.02)
     text = out.getvalue()
     assert "9/10 [" in text and "<00:0" in text and "step/s" in text  # steps, ETA, rate
+
+
+def test_steps_equal_to_an_epoch_schedule_train_the_same_model(ellipse_video, tmp_path):
+    # what keeps the demo's figures: 5 epochs x 60 steps became steps: 300 (here 2 x 3)
+    by_epochs = tiny_config(epochs=2, steps_per_epoch=3, dropout=0.2, curriculum_epoch=1)
+    by_steps = tiny_config(steps=6, steps_per_epoch=3, dropout=0.2, curriculum_epoch=1)
+    data = _data(ellipse_video, by_epochs)
+    a = train(data, by_epochs, tmp_path / "a", plots=False)
+    b = train(data, by_steps, tmp_path / "b", plots=False)
+    cols = ["step", "epoch", "loss", "separation", "lr"]
+    assert a.history[cols].equals(b.history[cols])
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
