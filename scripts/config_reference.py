@@ -19,6 +19,8 @@ OUT = ROOT / "docs" / "configuration.md"
 
 
 def _type_text(tp) -> str:
+    if typing.get_origin(tp) is typing.Union:  # int | Literal[...] prints as Union[...]
+        return " | ".join(_type_text(a) for a in typing.get_args(tp))
     text = str(tp).replace("typing.", "")
     return getattr(tp, "__name__", text) if not typing.get_args(tp) else text
 
