@@ -94,7 +94,11 @@ def run(ctx: StageContext) -> None:
     if result.info["stopped_by"] == "minutes":
         # The run is done (its manifest says where it stopped); the checkpoint stays so that a
         # re-run with a larger `minutes`, or none, continues from this step.
-        log.info("discover: stopped by minutes: %s", cfg.minutes)
+        log.info(
+            "discover: stopped by the %g-minute limit; %s kept for a longer one",
+            cfg.minutes,
+            ctx.out_dir / "checkpoints",
+        )
     else:
         # The final model is written: the intermediate checkpoint has served its purpose, and
         # a forced re-run must train afresh.
