@@ -203,7 +203,7 @@ def print_tables(df: pd.DataFrame, args: argparse.Namespace) -> None:
 DISCOVER_RUN = dict(DISCOVER)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--worlds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--frames", type=int, default=1800)
@@ -217,7 +217,7 @@ def main() -> None:
     ap.add_argument(
         "--table", action="store_true", help="print the tables of the finished rows and stop"
     )
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     DISCOVER_RUN.update(
         steps=args.steps, steps_per_epoch=min(DISCOVER["steps_per_epoch"], args.steps)
@@ -227,7 +227,7 @@ def main() -> None:
     if not finished.empty:
         # A row finished at these settings is not re-run (its stages would all be cached and
         # its wall times read 0): resume where an interrupted run stopped.
-        same = finished.discover.map(lambda d: d == DISCOVER_RUN) | (finished.source == "gt")
+        same = finished.settings.map(lambda d: d == DISCOVER_RUN) | (finished.source == "gt")
         finished = finished[same]
     if not args.table:
         for seed in args.worlds:
@@ -247,12 +247,13 @@ def main() -> None:
                     metrics, seconds = run_row(path, source, *ROWS[name], discover=DISCOVER_RUN)
                     rec = {"world": seed, "source": source, "row": name}
                     rec |= {**figures(metrics), **seconds}
-                    rec |= {"frames": args.frames, "size": args.size, "discover": DISCOVER_RUN}
+                    rec |= {"frames": args.frames, "size": args.size, "settings": DISCOVER_RUN}
                     with log_path.open("a") as f:
                         f.write(json.dumps(rec) + "\n")
                     print(f"world {seed} {source} {name}: {rec}", flush=True)
     print_tables(load_results(log_path, args), args)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
