@@ -152,7 +152,7 @@ def load_results(path: Path, args: argparse.Namespace) -> pd.DataFrame:
 
 def print_tables(df: pd.DataFrame, args: argparse.Namespace) -> None:
     """The markdown tables of the finished rows in ``df``."""
-    done = sorted(df.world.unique()) if len(df) else []
+    done = sorted(int(w) for w in df.world.unique()) if len(df) else []
     print(
         f"\nBehaviour classifiers on {' and '.join(args.source)} keypoints; synthetic worlds "
         f"{done} (asked: {args.worlds}) of six {args.frames}-frame {args.size}x{args.size} videos "
@@ -232,8 +232,10 @@ def main(argv: list[str] | None = None) -> int:
     if not args.table:
         for seed in args.worlds:
             path = world(args.workdir, seed, args.frames, args.size)
-            for source in args.source:
-                for name in args.rows:
+            # Row by row, each on every source: the first row's figures of all sources come
+            # first when a world is cut short.
+            for name in args.rows:
+                for source in args.source:
                     if (
                         not finished.empty
                         and (
