@@ -5,7 +5,12 @@ The demo makes a small synthetic video set of two identical mice with exact grou
 
 * ``bkind-multi``: keypoints discovered with per-agent masking (the method of this tool);
 * ``bkind``: the single-agent B-KinD baseline (``masking: none``);
-* ``ground-truth``: the classifier on the ground-truth keypoints (an upper bound).
+* ``ground-truth``: the classifier on the ground-truth keypoints (an upper bound);
+* ``bkind-multi-conv1d``: the first project's keypoints with the CalMS21 1D-conv baseline
+  classifier instead of the boosted trees, the papers' protocol, side by side.
+
+The first three use gradient-boosted trees on windowed features (``classifier: gbm``), which
+learn the rare behaviours of a small project where the 1D-conv baseline does not.
 
 It prints the headline figures (MAP of the behaviour classifier, %-MSE of the keypoint
 regression, and the mask-centroid baseline) and writes ``report.html`` with the three side
@@ -40,7 +45,8 @@ DEMO_STAGES: dict[str, dict[str, Any]] = {
         "overlay_samples": 4,
     },
     "features": {},
-    "classify": {"seeds": [42, 43, 44], "epochs": 8, "channels": [32, 32, 32]},
+    # Boosted trees (the 1D-conv settings are for the conv1d variant).
+    "classify": {"classifier": "gbm", "seeds": [42, 43, 44], "epochs": 8, "channels": [32, 32, 32]},
     "evaluate": {},
 }
 
@@ -50,12 +56,22 @@ VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
     "bkind-multi": {"discover": {"masking": "per_agent"}},
     "bkind": {"discover": {"masking": "none", "image_size": 96, "batch_size": 8}},
     "ground-truth": {"features": {"source": "gt"}, "evaluate": {"keypoints": False}},
+    "bkind-multi-conv1d": {
+        "discover": {"masking": "per_agent"},
+        "classify": {"classifier": "conv1d"},
+    },
 }
 
 QUICK_SYNTH = dict(frames=300, width=128, height=128)
 QUICK_STAGES = {
     "discover": {"epochs": 2, "steps_per_epoch": 20, "curriculum_epoch": 1},
-    "classify": {"seeds": [42], "epochs": 2, "channels": [16, 16, 16], "window": 30},
+    "classify": {
+        "seeds": [42],
+        "epochs": 2,
+        "channels": [16, 16, 16],
+        "window": 30,
+        "gbm_iterations": 30,
+    },
 }
 
 
