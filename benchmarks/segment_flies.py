@@ -77,8 +77,10 @@ def thorax_slp(path: Path) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["frame", "track", "x", "y"])
 
 
-def segment(video: Path, out_dir: Path, stop: int | None = None, **settings) -> dict:
-    """Run the background segmenter on ``video`` (2 agents) into ``out_dir``."""
+def segment(
+    video: Path, out_dir: Path, stop: int | None = None, agents: int = 2, **settings
+) -> dict:
+    """Run the background segmenter on ``video`` (``agents`` slots) into ``out_dir``."""
     from pipeline.masks import MASKS_SCHEMA
     from pipeline.store import TableSpec, TableWriter
     from stages.segment import SegmentConfig
@@ -89,7 +91,7 @@ def segment(video: Path, out_dir: Path, stop: int | None = None, **settings) -> 
     info = segment_video(
         video,
         video.stem,
-        2,
+        agents,
         SegmentConfig(**settings),
         lambda: TableWriter(masks, TableSpec(MASKS_SCHEMA)),
         out_dir,
@@ -175,19 +177,45 @@ def overlay(video: Path, masks: Path, out_png: Path, n: int = 4) -> None:
     cv2.imwrite(str(out_png), cv2.cvtColor(np.hstack(tiles), cv2.COLOR_RGB2BGR))
 
 
-def frame_kinds(gt: np.ndarray) -> dict[str, np.ndarray]:
-    """Frames where the animals are apart, touch (neither hidden), or one is partly hidden.
+def frame_kinds(gt: np.ndarray, n: int = 2) -> dict[str, np.ndarray]:
+    """Per frame and animal: apart, touching (none of its group hidden), or partly hidden.
 
-    Hidden: an animal's visible area is under 80% of its median visible area (mounts,
-    attacks); touch: the two ground-truth masks share an edge.
+    An animal's *group* in a frame is the set of animals linked to it by touching ground-truth
+    masks (sharing an edge). Hidden: some animal of the group shows under 80% of its median
+    visible area (mounts, attacks, the middle of a huddle); touching: the group has another
+    animal; apart: it is alone. With two animals this is the frame's kind for both of them
+    whenever they touch.
+
+    Parameters
+    ----------
+    gt
+        (F, H, W) ground-truth label maps, ids 1..n.
+    n
+        Number of animals.
+
+    Returns
+    -------
+    ``{"apart", "touch", "hidden"}`` -> (F, n) bool.
     """
     import cv2
+    from scipy.sparse.csgraph import connected_components
 
-    area = np.array([[(g == k).sum() for k in (1, 2)] for g in gt], float)
-    hidden = (area < 0.8 * np.median(area, axis=0)).any(axis=1)
+    area = np.array([[(g == k).sum() for k in range(1, n + 1)] for g in gt], float)
+    hidden_own = area < 0.8 * np.median(area, axis=0)
     kernel = np.ones((3, 3), np.uint8)
-    touch = np.array([(cv2.dilate((g == 1).astype(np.uint8), kernel) & (g == 2)).any() for g in gt])
-    return {"apart": ~touch & ~hidden, "touch": touch & ~hidden, "hidden": hidden}
+    hidden = np.zeros_like(hidden_own)
+    grouped = np.zeros_like(hidden_own)
+    for t, g in enumerate(gt):
+        grown = [cv2.dilate((g == k).astype(np.uint8), kernel) > 0 for k in range(1, n + 1)]
+        touch = np.array(
+            [[a != b and bool((grown[a] & (g == b + 1)).any()) for b in range(n)] for a in range(n)]
+        )
+        _, comp = connected_components(touch | touch.T, directed=False)
+        for c in np.unique(comp):
+            members = comp == c
+            hidden[t, members] = hidden_own[t, members].any()
+            grouped[t, members] = members.sum() > 1
+    return {"apart": ~grouped & ~hidden, "touch": grouped & ~hidden, "hidden": hidden}
 
 
 SYNTH = [  # (body, appearance, segment settings)
@@ -230,7 +258,7 @@ def synth_rows(frames: int, seeds: tuple[int, ...] = (0, 1)) -> list[str]:
                     own = np.stack(
                         [m.per_frame_iou[:, g - 1, m.mapping[g] - 1] for g in (1, 2)], axis=1
                     )
-                    kinds = frame_kinds(gt)
+                    kinds = frame_kinds(gt, 2)
                     by_kind = " | ".join(
                         f"{own[sel].mean():.3f} ({sel.mean():.0%})" if sel.any() else "-"
                         for sel in kinds.values()

@@ -178,23 +178,25 @@ def paired_throughput(video: Path, other: Path, repeats: int) -> dict[str, list[
     return ratios
 
 
-def _synth_child(video: str, gt: str, resting: str) -> None:
-    """Subprocess entry: segment a synthetic video with this folder's code; print its scores."""
+def _synth_child(video: str, gt: str, resting: str, agents: str, out: str) -> None:
+    """Subprocess entry: segment a synthetic video with this folder's code; print its scores.
+
+    The masks and tracks stay in ``out`` (for looking at where identities switch).
+    """
     import json
-    import tempfile
 
     from benchmarks.segment_flies import frame_kinds
     from benchmarks.segment_flies import segment as run_segment
     from evaluation.identity import mask_metrics
     from pipeline.masks import read_masks
 
-    with tempfile.TemporaryDirectory() as d:
-        info = run_segment(Path(video), Path(d))
-        m = mask_metrics(info["masks"], gt, 2)
+    n = int(agents)
+    info = run_segment(Path(video), Path(out), agents=n)
+    m = mask_metrics(info["masks"], gt, n)
     _, truth = read_masks(gt)
-    own = np.stack([m.per_frame_iou[:, g - 1, m.mapping[g] - 1] for g in (1, 2)], axis=1)
-    kinds = frame_kinds(truth)
-    held = np.load(resting)
+    own = np.stack([m.per_frame_iou[:, g - 1, m.mapping[g] - 1] for g in range(1, n + 1)], axis=1)
+    kinds = frame_kinds(truth, n)
+    held = np.repeat(np.load(resting)[:, None], n, axis=1)
     kinds = {k: v & ~held for k, v in kinds.items()} | {"resting": held}
     print(
         json.dumps(
@@ -206,39 +208,62 @@ def _synth_child(video: str, gt: str, resting: str) -> None:
                 },
                 "idf1": m.idf1,
                 "switches": m.id_switches,
+                "uncertain": info["uncertain_rows"] / max(1, n * info["frames"]),
             }
         )
     )
 
 
-def synth_rows(other: Path | None, frames: int, seeds: list[int], work: Path) -> list[str]:
+SYNTH_CASES = {  # name -> (agents, arena side in px)
+    "pair": (2, 256),
+    "group4": (4, 320),
+    "group6": (6, 384),
+}
+"""The synthetic resting + huddle cases: 2 mice at 256x256 (the first table), and groups of
+4 and 6 in arenas grown so that the bodies (``body_length`` shrinks as 1 / sqrt(agents)) keep
+about the pair's length in pixels (62-72 px) and the floor per animal stays close."""
+
+
+def synth_rows(
+    other: Path | None,
+    frames: int,
+    seeds: list[int],
+    work: Path,
+    case: str = "pair",
+    video: int = 0,
+) -> list[str]:
     """Same-look synthetic mice that rest (first and last third) and huddle (10 s).
 
-    Each video is segmented by this checkout's code and, with ``other``, by that checkout's.
+    Each video (``synth0<video>`` of each seed, of the ``case`` in :data:`SYNTH_CASES`) is
+    segmented by this checkout's code and, with ``other``, by that checkout's.
     """
     import json
 
     from evaluation.synth import SynthConfig, World, make_dataset
 
+    agents, side = SYNTH_CASES[case]
     rows = []
     for seed in seeds:
         cfg = SynthConfig(
-            agents=2, frames=frames, videos=2, width=256, height=256, seed=seed,
+            agents=agents, frames=frames, videos=2, width=side, height=side, seed=seed,
             rest=("start", "end"), huddle_s=10.0,
         )  # fmt: skip
-        root = work / f"synth_rest_huddle_{frames}_{seed}"
+        suffix = "" if case == "pair" else f"_{case}"
+        root = work / f"synth_rest_huddle_{frames}_{seed}{suffix}"
         if not (root / "project.yaml").exists():
             make_dataset(root, cfg)
-        world = World(cfg, 0)
-        resting = root / "synth00.resting.npy"
+        vid = cfg.video_id(video)
+        world = World(cfg, video)
+        resting = root / f"{vid}.resting.npy"
         np.save(resting, world.resting)
-        video, gt = root / "videos" / "synth00.mp4", root / "gt" / "synth00.masks.parquet"
+        path, gt = root / "videos" / f"{vid}.mp4", root / "gt" / f"{vid}.masks.parquet"
         for name, code in (("this", ROOT), ("other", other)):
             if code is None:
                 continue
             out = subprocess.run(
                 [sys.executable, str(code / "benchmarks" / "segment_resting.py"),
-                 "--synth-child", str(video), str(gt), str(resting)],
+                 "--synth-child", str(path), str(gt), str(resting), str(agents),
+                 str(root / f"seg_{vid}_{code.name}")],
                 check=True, capture_output=True, text=True, cwd=code,
             )  # fmt: skip
             r = json.loads(out.stdout.strip().splitlines()[-1])
@@ -246,9 +271,10 @@ def synth_rows(other: Path | None, frames: int, seeds: list[int], work: Path) ->
                 "-" if v[0] is None else f"{v[0]:.3f} ({v[1]:.0%})" for v in r["kinds"].values()
             )
             label = "this commit" if name == "this" else f"{other.name}"
+            iou = " / ".join(f"{x:.3f}" for x in r["iou"])
             rows.append(
-                f"| seed {seed} synth00, {label} | {' / '.join(f'{x:.3f}' for x in r['iou'])} | "
-                f"{kinds} | {r['idf1']:.3f} | {r['switches']} |"
+                f"| {agents} mice {side}px, seed {seed} {vid}, {label} | {iou} | "
+                f"{kinds} | {r['idf1']:.3f} | {r['switches']} | {r['uncertain']:.1%} |"
             )
             print(rows[-1], flush=True)
     return rows
@@ -262,13 +288,22 @@ def main() -> None:
     ap.add_argument("--skip-shared", action="store_true", help="only the held cases")
     ap.add_argument("--only", help="only this held case (still_start, still_end, still_middle)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
-    ap.add_argument("--synth-child", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--synth-child", nargs=5, help=argparse.SUPPRESS)
     ap.add_argument(
         "--synth",
         type=int,
         default=0,
         metavar="FRAMES",
-        help="only the synthetic resting + huddle mice, FRAMES per video (3 seeds)",
+        help="only the synthetic resting + huddle mice, FRAMES per video",
+    )
+    ap.add_argument("--case", choices=sorted(SYNTH_CASES), default="pair", help="with --synth")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="with --synth")
+    ap.add_argument(
+        "--video",
+        type=int,
+        default=0,
+        help="with --synth: which video of each seed (0: synth00, the development cases; "
+        "1: synth01, held out)",
     )
     ap.add_argument(
         "--pair-with",
@@ -289,10 +324,10 @@ def main() -> None:
         other = Path(args.pair_with).resolve() if args.pair_with else None
         print(
             "| video | mean mask IoU per agent | IoU apart | IoU touching | "
-            "IoU one partly hidden | IoU resting | IDF1 | ID switches |\n"
-            "|---|---|---|---|---|---|---|---|"
+            "IoU one partly hidden | IoU resting | IDF1 | ID switches | uncertain |\n"
+            "|---|---|---|---|---|---|---|---|---|"
         )
-        synth_rows(other, args.synth, [0, 1, 2], Path(args.work))
+        synth_rows(other, args.synth, args.seeds, Path(args.work), args.case, args.video)
         return
     if args.pair_with:
         other = Path(args.pair_with).resolve()
