@@ -185,14 +185,28 @@ def _synth_child(video: str, gt: str, resting: str, agents: str, out: str) -> No
     """
     import json
 
+    import pandas as pd
+    from scipy.optimize import linear_sum_assignment
+
     from benchmarks.segment_flies import frame_kinds
     from benchmarks.segment_flies import segment as run_segment
     from evaluation.identity import mask_metrics
     from pipeline.masks import read_masks
+    from stages.segment import UNCERTAIN
 
     n = int(agents)
     info = run_segment(Path(video), Path(out), agents=n)
     m = mask_metrics(info["masks"], gt, n)
+    # Identity errors: (frame, animal) pairs whose slot of the frame's own matching (IoU >=
+    # 0.5) is not the animal's slot over the video; flagged: that slot is UNCERTAIN there.
+    tracks = pd.read_parquet(Path(out) / f"{Path(video).stem}.tracks.parquet")
+    flags = tracks.pivot(index="frame", columns="agent", values="flags").to_numpy()
+    wrong = flagged = 0
+    for t, sim in enumerate(m.per_frame_iou):
+        for g, p in zip(*linear_sum_assignment(-sim), strict=True):
+            if sim[g, p] >= 0.5 and p != m.mapping.get(g + 1, 0) - 1:
+                wrong += 1
+                flagged += bool(flags[t, p] & UNCERTAIN)
     _, truth = read_masks(gt)
     own = np.stack([m.per_frame_iou[:, g - 1, m.mapping[g] - 1] for g in range(1, n + 1)], axis=1)
     kinds = frame_kinds(truth, n)
@@ -209,6 +223,8 @@ def _synth_child(video: str, gt: str, resting: str, agents: str, out: str) -> No
                 "idf1": m.idf1,
                 "switches": m.id_switches,
                 "uncertain": info["uncertain_rows"] / max(1, n * info["frames"]),
+                "wrong": wrong,
+                "flagged": flagged / wrong if wrong else None,
             }
         )
     )
@@ -271,10 +287,12 @@ def synth_rows(
                 "-" if v[0] is None else f"{v[0]:.3f} ({v[1]:.0%})" for v in r["kinds"].values()
             )
             label = "this commit" if name == "this" else f"{other.name}"
+            flagged = "-" if r.get("flagged") is None else f"{r['flagged']:.0%}"
             iou = " / ".join(f"{x:.3f}" for x in r["iou"])
             rows.append(
                 f"| {agents} mice {side}px, seed {seed} {vid}, {label} | {iou} | "
-                f"{kinds} | {r['idf1']:.3f} | {r['switches']} | {r['uncertain']:.1%} |"
+                f"{kinds} | {r['idf1']:.3f} | {r['switches']} | {r['uncertain']:.1%} | "
+                f"{r.get('wrong', '-')} | {flagged} |"
             )
             print(rows[-1], flush=True)
     return rows
@@ -324,8 +342,9 @@ def main() -> None:
         other = Path(args.pair_with).resolve() if args.pair_with else None
         print(
             "| video | mean mask IoU per agent | IoU apart | IoU touching | "
-            "IoU one partly hidden | IoU resting | IDF1 | ID switches | uncertain |\n"
-            "|---|---|---|---|---|---|---|---|---|"
+            "IoU one partly hidden | IoU resting | IDF1 | ID switches | uncertain | "
+            "identity errors | errors flagged uncertain |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|"
         )
         synth_rows(other, args.synth, args.seeds, Path(args.work), args.case, args.video)
         return

@@ -30,7 +30,7 @@ from pipeline.progress import progress
 from pipeline.stage import StageContext
 from pipeline.store import atomic_write_bytes
 from pipeline.video import Clip, iter_frames, prefetch, probe
-from stages.segment import ABSENT, RELINKED, SegmentConfig
+from stages.segment import ABSENT, RELINKED, UNCERTAIN, SegmentConfig
 from stages.segment.background import BackgroundModel, SegmentError
 from stages.segment.detection import check_agent_count, fit_model, no_animal_error, segment_shape
 from stages.segment.framewise import segment_video_framewise
@@ -253,10 +253,10 @@ def segment_video(
         spool.close()
         t_pass = time.perf_counter()
         _check_detections(tracked, path, n_agents, model, config)
-        mapping, swaps = _relink(tracked, n_agents, model, config)
+        mapping, swaps, doubtful = _relink(tracked, n_agents, model, config)
         t_relink = time.perf_counter()
         _write_masks(masks_writer, spool, mapping, skip, keep)
-        rows = _track_rows(tracked, mapping, swaps, video_id, video_info.fps, n_agents)
+        rows = _track_rows(tracked, mapping, swaps, doubtful, video_id, video_info.fps, n_agents)
     finally:
         cv2.setNumThreads(cv_threads)
         spool.remove()
@@ -395,10 +395,18 @@ def _check_detections(
 
 def _relink(
     tracked: _Tracked, n_agents: int, model: BackgroundModel, config: SegmentConfig
-) -> tuple[np.ndarray, list[tuple[int, tuple[int, ...]]]]:
-    """The final slot of each provisional slot per frame, and the swaps (:func:`relink`)."""
+) -> tuple[np.ndarray, list[tuple[int, tuple[int, ...]]], np.ndarray]:
+    """The final slot of each provisional slot per frame, the swaps and the doubtful frames.
+
+    See :func:`relink`; without the relinker nothing is swapped or doubted.
+    """
     if not config.relink:
-        return np.tile(np.arange(n_agents), (len(tracked.shapes), 1)), []
+        n_frames = len(tracked.shapes)
+        return (
+            np.tile(np.arange(n_agents), (n_frames, 1)),
+            [],
+            np.zeros((n_frames, n_agents), bool),
+        )
     return relink(
         np.array(tracked.cx, float),
         np.array(tracked.cy, float),
@@ -424,17 +432,27 @@ def _track_rows(
     tracked: _Tracked,
     mapping: np.ndarray,
     swaps: list[tuple[int, tuple[int, ...]]],
+    doubtful: np.ndarray,
     video_id: str,
     fps: float,
     n_agents: int,
 ) -> TrackRows:
-    """The tracks of every frame (context frames included) in their final slots."""
+    """The tracks of every frame (context frames included) in their final slots.
+
+    ``doubtful`` (F, N, provisional slots) adds the ``UNCERTAIN`` flag: the relinker's
+    episodes that no cue decided.
+    """
     swap_frames = {t for t, _ in swaps}
     rows = TrackRows(video_id, heading_lag(fps))
     for t, row in enumerate(tracked.shapes):
         final = [None] * n_agents
-        for s, item in enumerate(row):
-            final[mapping[t, s]] = item
+        for s, (shape, score, flags, axis) in enumerate(row):
+            final[mapping[t, s]] = (
+                shape,
+                score,
+                flags | (UNCERTAIN if doubtful[t, s] else 0),
+                axis,
+            )
         for slot, (shape, score, flags, axis) in enumerate(final, start=1):
             if t in swap_frames:
                 flags |= RELINKED

@@ -69,5 +69,5 @@ def test_a_long_rest_does_not_make_posture_noise_look_like_identity():
     moved[25:] = np.hypot(cx[25:] - cx[:-25], cy[25:] - cy[:-25]) >= 0.1 * 20.0
     _, informative = _feature_scales(feats, groups < 0, 25, moved)
     assert not informative.any()
-    mapping, swaps = relink(cx, cy, feats, groups, 20.0)
+    mapping, swaps, _ = relink(cx, cy, feats, groups, 20.0)
     assert swaps == [] and (mapping == np.arange(2)).all()

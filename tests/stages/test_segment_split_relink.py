@@ -70,7 +70,7 @@ def test_relink_leaves_same_looking_animals_alone():
     assert not informative.any()
     for seed in range(5):
         feats = np.random.default_rng(seed).normal(500, 40, (100, 2, 1))
-        mapping, swaps = relink(cx, cy, feats, groups, 20.0)
+        mapping, swaps, _ = relink(cx, cy, feats, groups, 20.0)
         assert swaps == [] and (mapping == np.arange(2)).all()
 
 
@@ -86,7 +86,7 @@ def test_relink_undoes_a_swap_where_it_happened_inside_the_episode():
     cx[50:], cy[50:] = cx[50:, ::-1], cy[50:, ::-1]
     _, informative = _feature_scales(feats, groups < 0, 25)
     assert list(informative) == [False, True]
-    mapping, swaps = relink(cx, cy, feats, groups, 20.0)
+    mapping, swaps, _ = relink(cx, cy, feats, groups, 20.0)
     assert swaps == [(50, (1, 0))]
     assert (mapping[:50] == [0, 1]).all() and (mapping[50:] == [1, 0]).all()
     final = np.empty((100, 2))
@@ -106,8 +106,67 @@ def test_relink_uses_motion_across_a_short_crossing(swapped):
     if swapped:
         cx[34:] = cx[34:, ::-1]
     feats = np.random.default_rng(3).normal(500, 40, (n, 2, 1))
-    mapping, swaps = relink(cx, cy, feats, groups, 10.0)
+    mapping, swaps, _ = relink(cx, cy, feats, groups, 10.0)
     if swapped:
         assert swaps == [(34, (1, 0))] and (mapping[34:] == [1, 0]).all()
     else:
         assert swaps == [] and (mapping == [0, 1]).all()
+
+
+def _long_merge(out_a, out_b, n=120, start=40, end=79):
+    """Two same-look animals walk in, share a blob for 40 frames, and walk out from there.
+
+    Before the merge they come down x side by side (y 40 and 60); after it, slot 0 leaves
+    from ``out_a`` and slot 1 from ``out_b`` (their first positions alone), both walking on.
+    """
+    t = np.arange(n, dtype=float)
+    cx = np.empty((n, 2))
+    cy = np.empty((n, 2))
+    cx[:start] = (60 + t[:start, None] - start) * np.ones(2)
+    cy[:start] = [40.0, 60.0]
+    cx[start : end + 1] = cx[start - 1]
+    cy[start : end + 1] = cy[start - 1]
+    for s, (x, y) in enumerate((out_a, out_b)):
+        cx[end + 1 :, s] = x + t[: n - end - 1]
+        cy[end + 1 :, s] = y
+    groups = np.full((n, 2), -1)
+    groups[start : end + 1] = 0
+    feats = np.random.default_rng(4).normal(500, 40, (n, 2, 1))
+    return cx, cy, feats, groups
+
+
+def test_relink_flags_a_long_merge_that_no_cue_decides():
+    # Same look, and they come out far from where they went in, side by side: the slots are
+    # kept (no guess) and the frames from the merge to the first one apart are doubtful.
+    cx, cy, feats, groups = _long_merge((110.0, 52.0), (110.0, 48.0))
+    mapping, swaps, doubtful = relink(cx, cy, feats, groups, 20.0)
+    assert swaps == [] and (mapping == np.arange(2)).all()
+    assert doubtful[40:81].all() and not doubtful[:40].any() and not doubtful[81:].any()
+
+
+def test_relink_trusts_animals_that_come_out_where_they_went_in():
+    # A long rest in contact: nobody moved, so no other reading is close.
+    cx, cy, feats, groups = _long_merge((60.0, 40.5), (60.0, 59.5))
+    mapping, swaps, doubtful = relink(cx, cy, feats, groups, 20.0)
+    assert swaps == [] and (mapping == np.arange(2)).all() and not doubtful.any()
+
+
+def test_relink_restores_same_look_animals_of_different_size_after_a_long_merge():
+    # A small and a large animal of one colour pile up for 40 frames and come out with their
+    # slots swapped by the tracker: their size, learned from the frames each was alone,
+    # restores them. The merge is too long for motion, and they come out displaced.
+    cx, cy, _, groups = _long_merge((110.0, 52.0), (110.0, 48.0))
+    rng = np.random.default_rng(5)
+    n = len(cx)
+    area = np.stack([rng.normal(350, 10, n), rng.normal(700, 10, n)], axis=1)
+    length = np.sqrt(area) * 1.8 + rng.normal(0, 0.3, (n, 2))
+    bright = rng.normal(90, 2, (n, 2))
+    feats = np.stack([area, bright, length], axis=2)
+    feats[80:] = feats[80:, ::-1]  # the tracker swapped them where they parted
+    cx[80:], cy[80:] = cx[80:, ::-1].copy(), cy[80:, ::-1].copy()
+    mapping, swaps, doubtful = relink(cx, cy, feats, groups, 20.0)
+    assert [s[1] for s in swaps] == [(1, 0)] and (mapping[:40] == [0, 1]).all()
+    assert (mapping[80:] == [1, 0]).all() and not doubtful.any()
+    final = np.empty((n, 2))
+    np.put_along_axis(final, mapping, feats[:, :, 0], axis=1)
+    assert (final[:, 0] < 500).all() and (final[:, 1] > 500).all()

@@ -3,9 +3,11 @@
 After the tracking pass, :func:`relink` revisits every episode in which agents shared a blob
 (:func:`_episodes`): when they separate, it compares each agent's appearance (area,
 brightness, length; only the features that tell the animals apart, :func:`_feature_scales`)
-and motion in the frames before and after (:func:`_window`), and swaps identities when the
-swapped reading is clearly cheaper (:func:`_swap`, placed in the episode by
-:func:`_swap_frame`).
+and motion in its own frames alone before and after (:func:`_window`), and swaps identities
+when the swapped reading is clearly cheaper (:func:`_decide`, placed in the episode by
+:func:`_swap_frame`). An episode that no cue decides either way (same-look animals in a long
+merge, or no frame alone to compare) keeps its slots and is returned as doubtful, for the
+``UNCERTAIN`` flag.
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ def relink(
     margin: float = 2.0,
     window: int = 25,
     motion_frames: int = 10,
-) -> tuple[np.ndarray, list[tuple[int, tuple[int, ...]]]]:
+    still_margin: float = 0.5,
+) -> tuple[np.ndarray, list[tuple[int, tuple[int, ...]]], np.ndarray]:
     """Revisit identities after every episode in which agents shared a blob.
 
     Parameters
@@ -48,6 +51,11 @@ def relink(
         Frames before and after an episode whose features are compared.
     motion_frames
         Episodes up to this long also use constant-velocity extrapolation.
+    still_margin
+        Longer episodes that no feature decides keep their slots without doubt when the
+        members come out where they went in: every other reading moves them further, by more
+        than this many animal lengths in all (animals resting or huddling in contact). This
+        only confirms the slots; it never swaps them.
 
     Returns
     -------
@@ -57,11 +65,16 @@ def relink(
         ``(frame, permutation)`` for each applied swap: from ``frame`` on, provisional slot
         ``s`` (after earlier swaps) becomes ``permutation[s]``. ``frame`` is the first after
         the episode, or the frame inside it where informative features place the swap.
+    doubtful
+        (F, N) bool, in provisional slots: the frames of episodes that no cue decided (neither
+        swapping nor keeping their slots beat the other reading by ``margin``), through the
+        first frame after each, for the members of each; their slots are kept.
     """
     n_frames, n = cx.shape
     mapping = np.tile(np.arange(n), (n_frames, 1))
+    doubtful = np.zeros((n_frames, n), bool)
     if n < 2 or n_frames == 0:
-        return mapping, []
+        return mapping, [], doubtful
     cx, cy, features = cx.copy(), cy.copy(), features.copy()
     alone = groups < 0
     present = ~np.isnan(cx)
@@ -82,32 +95,47 @@ def relink(
     for members, start, end in episodes:
         members = sorted(members)
         k = len(members)
-        if end + 1 >= n_frames:
+        if not any((alone[:start, s] & present[:start, s]).any() for s in members):
+            continue  # merged from the first sight: the slots are born here
+        pre = [_window(alone, present, [s], start - 1, -1, window) for s in members]
+        if end + 1 >= n_frames:  # never apart again: only stillness can confirm the slots
+            last = n_frames - 1
+            if any(w is None for w in pre) or not _still(
+                cx, cy, members, pre, last, length, still_margin
+            ):
+                doubtful[start:, members] = True
             continue
-        pre = _window(alone, present, members, start - 1, -1, window)
-        post = _window(alone, present, members, end + 1, +1, window)
-        if pre is None or post is None:
-            continue
+        post = [_window(alone, present, [s], end + 1, +1, window) for s in members]
         short = end - start + 1 <= motion_frames
-        if not use_features and not short:
-            continue  # nothing to decide by
+        if any(w is None for w in pre + post):
+            doubtful[start : end + 2, members] = True  # nothing to compare with
+            continue
+        if not (use_features or short):
+            first = [w[0] for w in post]
+            if not _still(cx, cy, members, pre, first, length, still_margin):
+                doubtful[start : end + 2, members] = True  # nothing to decide by
+            continue
         cost = np.zeros((k, k))
         if use_features:
             for a, sa in enumerate(members):
-                fa = np.nanmedian(features[pre, sa], axis=0)
+                fa = np.nanmedian(features[pre[a], sa], axis=0)
                 for b, sb in enumerate(members):
-                    fb = np.nanmedian(features[post, sb], axis=0)
+                    fb = np.nanmedian(features[post[b], sb], axis=0)
                     cost[a, b] = float(np.nansum(np.abs(fa - fb) / scale))
         if short:
-            gap = post[0] - pre[-1]
             for a, sa in enumerate(members):
-                p = pre[-2:] if len(pre) >= 2 else pre
+                p = pre[a][-2:]
                 vx = (cx[p[-1], sa] - cx[p[0], sa]) / max(1, p[-1] - p[0])
                 vy = (cy[p[-1], sa] - cy[p[0], sa]) / max(1, p[-1] - p[0])
-                ex, ey = cx[pre[-1], sa] + vx * gap, cy[pre[-1], sa] + vy * gap
                 for b, sb in enumerate(members):
-                    cost[a, b] += math.hypot(cx[post[0], sb] - ex, cy[post[0], sb] - ey) / length
-        perm = _swap(cost, members, n, margin)
+                    gap = post[b][0] - p[-1]
+                    ex, ey = cx[p[-1], sa] + vx * gap, cy[p[-1], sa] + vy * gap
+                    cost[a, b] += (
+                        math.hypot(cx[post[b][0], sb] - ex, cy[post[b][0], sb] - ey) / length
+                    )
+        perm, decided = _decide(cost, members, n, margin)
+        if not decided:
+            doubtful[start : end + 2, members] = True
         if perm is None:
             continue
         t = end + 1
@@ -119,17 +147,18 @@ def relink(
         features[t:] = features[t:, inv]
         alone[t:] = alone[t:, inv]
         present[t:] = present[t:, inv]
+        doubtful[t:] = doubtful[t:, inv]
         groups = groups.copy()
         groups[t:] = groups[t:, inv]
         mapping[t:] = np.asarray(perm)[mapping[t:]]
         swaps.append((t, tuple(perm)))
         log.info("relinked slots %s from frame %d", members, t)
-    return mapping, swaps
+    return mapping, swaps, doubtful
 
 
 def _swap_frame(
     features: np.ndarray,
-    pre: np.ndarray,
+    pre: list[np.ndarray],
     members: list[int],
     perm: list[int],
     start: int,
@@ -143,7 +172,7 @@ def _swap_frame(
     (before it the slots match the animals seen before the episode, from it on they match
     ``perm``); ``end + 1`` when the frames do not ask for an earlier one.
     """
-    ref = {s: np.nanmedian(features[pre, s], axis=0) for s in members}
+    ref = {s: np.nanmedian(features[w, s], axis=0) for s, w in zip(members, pre, strict=True)}
     keep, swap = [], []
     for t in range(start, end + 1):
         f = features[t]
@@ -159,22 +188,66 @@ def _swap_frame(
     return start + int(np.argmin(keep_before + swap_after))
 
 
-def _swap(cost: np.ndarray, members: list[int], n: int, margin: float) -> list[int] | None:
-    """Slot permutation that a (pre, post) cost matrix asks for, or ``None`` to keep slots.
+def _still(
+    cx: np.ndarray,
+    cy: np.ndarray,
+    members: list[int],
+    pre: list[np.ndarray],
+    post,
+    length: float,
+    margin: float,
+) -> bool:
+    """Whether the members come out of an episode where they went in (see ``still_margin``).
 
-    Applied only when it is cheaper than keeping the slots by more than ``margin``.
-    Post slot ``members[b]`` is really the agent of pre slot ``members[a]`` for each
-    assigned pair ``(a, b)``.
+    ``post`` is the frame after the episode of each member (a list) or one frame for all.
+    """
+    k = len(members)
+    post = [post] * k if np.isscalar(post) else post
+    cost = np.empty((k, k))
+    for a, sa in enumerate(members):
+        x, y = cx[pre[a][-1], sa], cy[pre[a][-1], sa]
+        for b, sb in enumerate(members):
+            cost[a, b] = math.hypot(cx[post[b], sb] - x, cy[post[b], sb] - y) / length
+    if np.isnan(cost).any():
+        return False
+    perm, decided = _decide(cost, members, max(members) + 1, margin)
+    return perm is None and decided
+
+
+def _decide(
+    cost: np.ndarray, members: list[int], n: int, margin: float
+) -> tuple[list[int] | None, bool]:
+    """Slot permutation that a (pre, post) cost matrix asks for, and whether it decides.
+
+    Post slot ``members[b]`` is really the agent of pre slot ``members[a]`` for each assigned
+    pair ``(a, b)``. A permutation is returned (else ``None``: keep the slots) when it is
+    cheaper than keeping the slots by more than ``margin``; the matrix decides when the
+    cheapest reading beats every other one, the kept slots included, by more than ``margin``.
+
+    Returns
+    -------
+    perm
+        The permutation of all ``n`` slots, or ``None``.
+    decided
+        ``False`` when some other reading costs within ``margin`` of the cheapest.
     """
     rows, cols = linear_sum_assignment(cost)
-    if np.array_equal(cols, np.arange(len(members))):
-        return None
-    if float(np.trace(cost)) - float(cost[rows, cols].sum()) <= margin:
-        return None
-    perm = list(range(n))
-    for a, b in zip(rows, cols, strict=True):
-        perm[members[b]] = members[a]
-    return perm
+    keep = float(np.trace(cost))
+    if not np.array_equal(cols, np.arange(len(members))):
+        if keep - float(cost[rows, cols].sum()) <= margin:
+            return None, False
+        perm = list(range(n))
+        for a, b in zip(rows, cols, strict=True):
+            perm[members[b]] = members[a]
+        return perm, True
+    # Keeping is cheapest: the next best reading leaves out at least one kept pair.
+    runner_up = math.inf
+    for a in range(len(members)):
+        c = cost.copy()
+        c[a, a] = 1e12
+        r, cc = linear_sum_assignment(c)
+        runner_up = min(runner_up, float(c[r, cc].sum()))
+    return None, runner_up - keep > margin
 
 
 _DRIFT_MOTION = 0.1
