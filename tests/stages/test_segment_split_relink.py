@@ -170,28 +170,3 @@ def test_relink_restores_same_look_animals_of_different_size_after_a_long_merge(
     final = np.empty((n, 2))
     np.put_along_axis(final, mapping, feats[:, :, 0], axis=1)
     assert (final[:, 0] < 500).all() and (final[:, 1] > 500).all()
-
-
-def test_a_split_part_jitter_does_not_steer_the_agent_prediction():
-    # An agent walking right at 2 px/frame enters a shared blob; the split gives it a part
-    # whose centroid jumps 6 px back. Its velocity must not follow the split (it steered the
-    # prediction, and the next split's seed, onto the neighbour: the synthetic mount and
-    # huddle swaps); it keeps its own, fading.
-    from stages.segment.tracking.blobs import Segment
-    from stages.segment.tracking.tracker import MERGED_VELOCITY_DECAY, Observation, Tracker
-
-    def part(x0, merged):
-        mask = np.zeros((9, 21), bool)
-        cv2.ellipse(mask.view(np.uint8), (10, 4), (10, 4), 0, 0, 360, 1, -1)
-        return Segment(x0, 20, mask, 0, merged=merged)
-
-    tracker = Tracker(1, 150.0)
-    for t in range(5):
-        tracker._commit(t, [Observation(part(10 + 2 * t, merged=False))])
-    st = tracker.states[0]
-    assert st.vx == pytest.approx(2.0, abs=0.2)
-    v0 = st.vx
-    tracker._commit(5, [Observation(part(10 + 2 * 4 - 6, merged=True))])
-    assert st.vx == pytest.approx(MERGED_VELOCITY_DECAY * v0) and st.vx > 0
-    tracker._commit(6, [Observation(part(10 + 2 * 6, merged=False))])  # alone again: measured
-    assert st.vx > MERGED_VELOCITY_DECAY * v0

@@ -3,8 +3,7 @@
 Per frame (:meth:`Tracker.update`):
 
 1. Every recently seen agent predicts its mask (last mask shifted by its velocity) and claims
-   the blob its prediction overlaps most (or the nearest blob within the motion gate). The
-   velocity comes from frames alone; in a shared blob it fades (:data:`MERGED_VELOCITY_DECAY`).
+   the blob its prediction overlaps most (or the nearest blob within the motion gate).
 2. A blob claimed by several agents is split among them (:meth:`Tracker._split`, with the
    splitters of :mod:`stages.segment.tracking.blobs`); a blob too large for one animal that
    nobody else claims, while agents are missing, is split by k-means.
@@ -43,16 +42,6 @@ from stages.segment.tracking.blobs import (
 log = logging.getLogger(__package__)
 
 _INFEASIBLE = 1e6
-
-MERGED_VELOCITY_DECAY = 0.8
-"""Per frame in a shared blob, the factor on an agent's velocity (from before the merge).
-
-Updating the velocity from split parts' centroids let a part's jitter carry its prediction,
-and the next split's seed, onto the neighbour: the same-look synthetic mice swapped in a
-mount (2 mice, seed 0: IDF1 0.974, 2 switches; 0.982, none, with the decay) and in a
-4-mouse huddle (seed 2: 0.766 against 0.996). Chosen on those development clips (synth00
-of seeds 0-2); 0.8 was the one value tried.
-"""
 
 
 @dataclass
@@ -367,12 +356,7 @@ class Tracker:
             if st.seen:
                 dt = max(1, frame - st.last_seen)
                 vx, vy = (seg.cx - st.cx) / dt, (seg.cy - st.cy) / dt
-                if seg.merged:
-                    # A split part's centroid jitters with the split, not with the animal:
-                    # carry the velocity from before the merge, fading (MERGED_VELOCITY_DECAY).
-                    st.vx, st.vy = MERGED_VELOCITY_DECAY * st.vx, MERGED_VELOCITY_DECAY * st.vy
-                else:
-                    st.vx, st.vy = 0.5 * st.vx + 0.5 * vx, 0.5 * st.vy + 0.5 * vy
+                st.vx, st.vy = 0.5 * st.vx + 0.5 * vx, 0.5 * st.vy + 0.5 * vy
                 if not seg.merged:
                     st.area = 0.8 * st.area + 0.2 * seg.area
             else:
