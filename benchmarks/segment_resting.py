@@ -178,6 +178,47 @@ def paired_throughput(video: Path, other: Path, repeats: int) -> dict[str, list[
     return ratios
 
 
+def flagged_errors(m, flags: np.ndarray) -> tuple[int, int, int]:
+    """How many identity errors and ID switches the ``UNCERTAIN`` flag marks.
+
+    Parameters
+    ----------
+    m
+        :func:`evaluation.identity.mask_metrics` result of the video.
+    flags
+        (F, N) ``tracks.flags`` per frame and slot.
+
+    Returns
+    -------
+    errors
+        (frame, animal) pairs whose slot in the frame's own matching (IoU >= 0.5) is not the
+        animal's slot over the video (a swap counts in every frame until it is undone).
+    flagged
+        How many of them have that slot flagged uncertain in that frame.
+    switches_flagged
+        How many of the CLEAR-MOT ID switches have the old or the new slot flagged
+        uncertain in one of the frames from the animal's last match to the switch.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    from stages.segment import UNCERTAIN
+
+    doubt = (flags & UNCERTAIN) > 0
+    errors = flagged = switches = 0
+    last: dict[int, tuple[int, int]] = {}
+    for t, sim in enumerate(m.per_frame_iou):
+        for g, p in zip(*linear_sum_assignment(-sim), strict=True):
+            if sim[g, p] < 0.5:
+                continue
+            if p != m.mapping.get(g + 1, 0) - 1:
+                errors += 1
+                flagged += bool(doubt[t, p])
+            if g in last and last[g][0] != p:
+                switches += bool(doubt[last[g][1] : t + 1, [last[g][0], p]].any())
+            last[g] = (p, t)
+    return errors, flagged, switches
+
+
 def _synth_child(video: str, gt: str, resting: str, agents: str, out: str) -> None:
     """Subprocess entry: segment a synthetic video with this folder's code; print its scores.
 
@@ -186,27 +227,18 @@ def _synth_child(video: str, gt: str, resting: str, agents: str, out: str) -> No
     import json
 
     import pandas as pd
-    from scipy.optimize import linear_sum_assignment
 
     from benchmarks.segment_flies import frame_kinds
     from benchmarks.segment_flies import segment as run_segment
     from evaluation.identity import mask_metrics
     from pipeline.masks import read_masks
-    from stages.segment import UNCERTAIN
 
     n = int(agents)
     info = run_segment(Path(video), Path(out), agents=n)
     m = mask_metrics(info["masks"], gt, n)
-    # Identity errors: (frame, animal) pairs whose slot of the frame's own matching (IoU >=
-    # 0.5) is not the animal's slot over the video; flagged: that slot is UNCERTAIN there.
     tracks = pd.read_parquet(Path(out) / f"{Path(video).stem}.tracks.parquet")
     flags = tracks.pivot(index="frame", columns="agent", values="flags").to_numpy()
-    wrong = flagged = 0
-    for t, sim in enumerate(m.per_frame_iou):
-        for g, p in zip(*linear_sum_assignment(-sim), strict=True):
-            if sim[g, p] >= 0.5 and p != m.mapping.get(g + 1, 0) - 1:
-                wrong += 1
-                flagged += bool(flags[t, p] & UNCERTAIN)
+    wrong, flagged, switches_flagged = flagged_errors(m, flags)
     _, truth = read_masks(gt)
     own = np.stack([m.per_frame_iou[:, g - 1, m.mapping[g] - 1] for g in range(1, n + 1)], axis=1)
     kinds = frame_kinds(truth, n)
@@ -225,6 +257,7 @@ def _synth_child(video: str, gt: str, resting: str, agents: str, out: str) -> No
                 "uncertain": info["uncertain_rows"] / max(1, n * info["frames"]),
                 "wrong": wrong,
                 "flagged": flagged / wrong if wrong else None,
+                "switches_flagged": switches_flagged,
             }
         )
     )
@@ -291,8 +324,8 @@ def synth_rows(
             iou = " / ".join(f"{x:.3f}" for x in r["iou"])
             rows.append(
                 f"| {agents} mice {side}px, seed {seed} {vid}, {label} | {iou} | "
-                f"{kinds} | {r['idf1']:.3f} | {r['switches']} | {r['uncertain']:.1%} | "
-                f"{r.get('wrong', '-')} | {flagged} |"
+                f"{kinds} | {r['idf1']:.3f} | {r['switches']} ({r['switches_flagged']} flagged) | "
+                f"{r['uncertain']:.1%} | {r['wrong']} | {flagged} |"
             )
             print(rows[-1], flush=True)
     return rows
@@ -342,7 +375,7 @@ def main() -> None:
         other = Path(args.pair_with).resolve() if args.pair_with else None
         print(
             "| video | mean mask IoU per agent | IoU apart | IoU touching | "
-            "IoU one partly hidden | IoU resting | IDF1 | ID switches | uncertain | "
+            "IoU one partly hidden | IoU resting | IDF1 | ID switches | uncertain rows | "
             "identity errors | errors flagged uncertain |\n"
             "|---|---|---|---|---|---|---|---|---|---|---|"
         )
