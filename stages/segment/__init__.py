@@ -48,7 +48,10 @@ MERGED      2      the agent shared one foreground blob with other agents; its m
                    a split of that blob (seeded watershed, or a shape fallback)
 FRAGMENTED  4      the agent's mask joins several separate blobs
 UNCERTAIN   8      the identity is doubtful: the assignment was ambiguous, outside the
-                   motion gate, or the merged blob was split without seeds
+                   motion gate, or the merged blob was split without seeds; or the
+                   agents shared a blob and no cue (appearance, motion, stillness) checked
+                   their slots when they parted (the relinker keeps them and flags the
+                   episode)
 RELINKED    16     identities were permuted here by the post-crossing relinker
 OVERLAP     32     imported masks overlapped; contested pixels went to one agent
 ==========  =====  ============================================================
