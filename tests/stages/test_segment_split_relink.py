@@ -170,3 +170,39 @@ def test_relink_restores_same_look_animals_of_different_size_after_a_long_merge(
     final = np.empty((n, 2))
     np.put_along_axis(final, mapping, feats[:, :, 0], axis=1)
     assert (final[:, 0] < 500).all() and (final[:, 1] > 500).all()
+
+
+def _side_by_side_clip(n=70, start=15, end=54, axes=((18, 8), (18, 8))):
+    """Two dark ellipses that walk right; pressed side by side (one blob) in start..end.
+
+    Apart they walk 30 px above and below the contact rows. ``axes``: semi-axes of each.
+    """
+    rng = np.random.default_rng(0)
+    frames = np.zeros((n, 128, 160, 3), np.uint8)
+    for t in range(n):
+        img = np.full((128, 160), 170.0)
+        pressed = start <= t <= end
+        ys = (56, 56 + axes[0][1] + axes[1][1] + 1) if pressed else (34, 102)
+        for (a, b), y in zip(axes, ys, strict=True):
+            m = np.zeros((128, 160), np.uint8)
+            cv2.ellipse(m, (round(25 + 1.5 * t), y), (a, b), 0, 0, 360, 1, -1)
+            img[m > 0] = 60
+        img += rng.normal(0, 3, img.shape)
+        frames[t] = np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+    return frames
+
+
+def test_segment_flags_a_long_same_look_merge_uncertain(tmp_path):
+    # End to end: the relinker's doubt reaches the tracks table. The two same-look animals
+    # move 60 px while pressed together, so neither motion nor stillness checks their slots.
+    import pyarrow.parquet as pq
+
+    from stages.segment import UNCERTAIN
+    from tests.stages.test_segment import run_segment, write_frames, write_project
+
+    folder = write_frames(tmp_path / "frames", _side_by_side_clip())
+    manifest, out = run_segment(write_project(tmp_path, {"v": folder}))
+    tracks = pq.read_table(out / "v.tracks.parquet").to_pandas()
+    doubt = tracks.assign(u=(tracks["flags"] & UNCERTAIN) > 0).groupby("frame").u.all()
+    assert doubt.loc[20:50].all() and not doubt.loc[:10].any() and not doubt.loc[60:].any()
+    assert manifest["info"]["relinks"] == 0
