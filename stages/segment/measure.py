@@ -12,6 +12,7 @@ and 95.8% with the whole mask.
 from __future__ import annotations
 
 import math
+from array import array
 from dataclasses import dataclass
 
 import cv2
@@ -142,8 +143,14 @@ class TrackRows:
     def __init__(self, video_id: str, heading_lag: int = 1):
         self.video_id = video_id
         self.heading_lag = heading_lag
-        self._cols: dict[str, list] = {c: [] for c in self._COLUMNS if c != "video_id"}
-        self._axis: list[tuple[float, float]] = []  # (angle, major / minor) for the heading
+        # Typed arrays, 8 bytes a value, not lists of Python numbers (32 bytes and more): an
+        # hour of video is millions of rows (benchmarks/long_video.py).
+        self._cols: dict[str, array] = {
+            c: array("d" if pa.types.is_floating(TRACKS_SCHEMA.field(c).type) else "q")
+            for c in self._COLUMNS
+            if c != "video_id"
+        }
+        self._axis = (array("d"), array("d"))  # angle, major / minor: for the heading
 
     def __len__(self) -> int:
         return len(self._cols["frame"])
@@ -173,7 +180,8 @@ class TrackRows:
         c["score"].append(score)
         c["flags"].append(flags)
         a = shape if axis is None or shape.area == 0 else axis
-        self._axis.append((a.angle, a.major / a.minor if a.minor > 0 else math.inf))
+        self._axis[0].append(a.angle)
+        self._axis[1].append(a.major / a.minor if a.minor > 0 else math.inf)
 
     def table(self) -> pa.Table:
         """The rows so far as a table of :data:`TRACKS_SCHEMA`."""
@@ -182,16 +190,15 @@ class TrackRows:
             if f.name == "heading":
                 arrays.append(pa.array(self._headings(), f.type))
             elif f.name != "video_id":
-                arrays.append(pa.array(self._cols[f.name], f.type))
+                values = np.frombuffer(self._cols[f.name], self._cols[f.name].typecode)
+                arrays.append(pa.array(values.astype(f.type.to_pandas_dtype()), f.type))
         return pa.Table.from_arrays(arrays, schema=TRACKS_SCHEMA)
 
     def _headings(self) -> np.ndarray:
-        c = self._cols
-        frame, agent = np.asarray(c["frame"], np.int64), np.asarray(c["agent"], np.int64)
-        cx, cy = np.asarray(c["cx"], np.float64), np.asarray(c["cy"], np.float64)
-        axis = np.asarray(self._axis, np.float64).reshape(-1, 2)
-        angle, elongation = axis[:, 0], axis[:, 1]
-        present = (np.asarray(c["flags"], np.int64) & ABSENT) == 0
+        c = {k: np.frombuffer(v, v.typecode) for k, v in self._cols.items()}
+        frame, agent, cx, cy = c["frame"], c["agent"], c["cx"], c["cy"]
+        angle, elongation = (np.frombuffer(a, np.float64) for a in self._axis)
+        present = (c["flags"] & ABSENT) == 0
         out = np.full(len(frame), np.nan, np.float32)
         for a in np.unique(agent):
             rows = np.flatnonzero(agent == a)

@@ -7,10 +7,10 @@ import math
 import os
 import tempfile
 import time
+from array import array
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -36,7 +36,7 @@ from stages.segment.detection import check_agent_count, fit_model, no_animal_err
 from stages.segment.framewise import segment_video_framewise
 from stages.segment.heading import heading_lag
 from stages.segment.importers.base import import_masks
-from stages.segment.measure import ABSENT_SHAPE, TrackRows
+from stages.segment.measure import ABSENT_SHAPE, Shape, TrackRows
 from stages.segment.quality import ContactSheet, quality_table, untracked_area
 from stages.segment.tracking.relink import relink
 from stages.segment.tracking.tracker import Observation, Tracker
@@ -261,7 +261,7 @@ def segment_video(
         cv2.setNumThreads(cv_threads)
         spool.remove()
     tracks = _in_range(rows.table(), skip, keep)
-    n_frames = len(tracked.shapes)
+    n_frames = tracked.n_frames
     n_frames = n_frames - skip if keep is None else min(keep, n_frames - skip)
     flags = tracks.column("flags").to_numpy()
     t_end = time.perf_counter()
@@ -289,49 +289,87 @@ def segment_video(
     }
 
 
-@dataclass
-class _Tracked:
-    """What the tracking pass found, per frame and provisional slot (before relinking)."""
+_SHAPE_INTS = ("area", "x0", "y0", "x1", "y1")
+_SHAPE_FLOATS = ("cx", "cy", "angle", "major", "minor")
 
-    shapes: list[list[tuple]] = field(default_factory=list)  # (Shape, score, flags, core axis)
-    cx: list[list[float]] = field(default_factory=list)  # centroid, NaN where absent
-    cy: list[list[float]] = field(default_factory=list)
-    # The relinker's appearance cues (area, brightness, length), NaN where absent.
-    features: list[list[tuple[float, float, float]]] = field(default_factory=list)
-    groups: list[list[int]] = field(default_factory=list)  # shared merged blob, else -1
-    detected: list[int] = field(default_factory=list)  # blobs per frame, vs the agent count
-    untracked: list[int] = field(default_factory=list)  # foreground where no agent is
+
+class _Tracked:
+    """What the tracking pass found, per frame and provisional slot (before relinking).
+
+    Kept in typed arrays, frame after frame and slot after slot (a few dozen bytes per agent
+    and frame, not Python objects), so an hour of video costs megabytes, not a gigabyte.
+    """
+
+    def __init__(self, n_agents: int):
+        self.n_agents = n_agents
+        self.shape = {k: array("q") for k in _SHAPE_INTS} | {k: array("d") for k in _SHAPE_FLOATS}
+        self.score, self.flags = array("d"), array("q")
+        self.present = array("b")
+        # The body core's ellipse (angle, major, minor) where one was measured, else NaN.
+        self.axis = (array("d"), array("d"), array("d"))
+        self.has_axis = array("b")
+        self.bright = array("d")  # the relinker's appearance cue, with area and length
+        self.groups = array("q")  # shared merged blob, else -1
+        self.detected = array("q")  # blobs per frame, vs the agent count
+        self.untracked = array("q")  # foreground where no agent is
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.detected)
 
     def add(
         self, obs: list[Observation], gray: np.ndarray, fore, heading_axis: str
     ) -> list[tuple[int, int, int, np.ndarray]]:
         """Record one frame's observations; return their ``(slot, x0, y0, mask)`` placements."""
         placed = []  # (slot, x0, y0, mask), painted in slot order by the spool
-        row, fx, fy, ff, fg = [], [], [], [], []
         for slot, o in enumerate(obs, start=1):
             seg = o.segment
             if seg is None:
-                row.append((ABSENT_SHAPE, 0.0, o.flags, None))
-                fx.append(math.nan)
-                fy.append(math.nan)
-                ff.append((math.nan, math.nan, math.nan))
-                fg.append(-1)
-                continue
-            y1, x1 = seg.y0 + seg.mask.shape[0], seg.x0 + seg.mask.shape[1]
-            placed.append((slot, seg.x0, seg.y0, seg.mask))
-            shape, axis = segment_shape(seg, fore, heading_axis)
-            row.append((shape, math.exp(-o.cost), o.flags, axis))
-            fx.append(shape.cx)
-            fy.append(shape.cy)
-            bright = float(gray[seg.y0 : y1, seg.x0 : x1][seg.mask].mean())
-            ff.append((shape.area, bright, shape.major))
-            fg.append(o.group)
-        self.shapes.append(row)
-        self.cx.append(fx)
-        self.cy.append(fy)
-        self.features.append(ff)
-        self.groups.append(fg)
+                shape, axis, score, bright = ABSENT_SHAPE, None, 0.0, math.nan
+            else:
+                y1, x1 = seg.y0 + seg.mask.shape[0], seg.x0 + seg.mask.shape[1]
+                placed.append((slot, seg.x0, seg.y0, seg.mask))
+                shape, axis = segment_shape(seg, fore, heading_axis)
+                score = math.exp(-o.cost)
+                bright = float(gray[seg.y0 : y1, seg.x0 : x1][seg.mask].mean())
+            for k, column in self.shape.items():
+                column.append(getattr(shape, k))
+            self.score.append(score)
+            self.flags.append(o.flags)
+            self.present.append(seg is not None)
+            self.has_axis.append(axis is not None)
+            for column, v in zip(self.axis, ("angle", "major", "minor"), strict=True):
+                column.append(math.nan if axis is None else getattr(axis, v))
+            self.bright.append(bright)
+            self.groups.append(o.group if seg is not None else -1)
         return placed
+
+    def column(self, values: array) -> np.ndarray:
+        """One per-slot column as a (frames, slots) array."""
+        return np.frombuffer(values, values.typecode).reshape(-1, self.n_agents)
+
+    def features(self) -> np.ndarray:
+        """The relinker's cues (area, brightness, length), (frames, slots, 3), NaN where absent."""
+        cues = np.stack(
+            [
+                self.column(self.shape["area"]).astype(float),
+                self.column(self.bright),
+                self.column(self.shape["major"]),
+            ],
+            axis=-1,
+        )
+        cues[self.column(self.present) == 0] = math.nan
+        return cues
+
+    def row(self, t: int, s: int) -> tuple[Shape, float, int, Shape | None]:
+        """The ``(shape, score, flags, core axis)`` of frame ``t``, provisional slot ``s``."""
+        i = t * self.n_agents + s
+        shape = Shape(*(self.shape[k][i] for k in (*_SHAPE_INTS, *_SHAPE_FLOATS)))
+        axis = None
+        if self.has_axis[i]:
+            angle, major, minor = (a[i] for a in self.axis)
+            axis = Shape(0, 0, 0, 0, 0, math.nan, math.nan, angle, major, minor)
+        return shape, self.score[i], self.flags[i], axis
 
 
 def _track(
@@ -362,7 +400,7 @@ def _track(
         split=config.split,
         split_thin=config.split_thin,
     )
-    tracked = _Tracked()
+    tracked = _Tracked(n_agents)
     expected = 0
     for i, gray in frames:
         if i != expected:
@@ -384,11 +422,11 @@ def _check_detections(
     tracked: _Tracked, path, n_agents: int, model: BackgroundModel, config: SegmentConfig
 ) -> None:
     """Raise for a pass with no frames or no animal; warn when the agent count looks wrong."""
-    n_frames = len(tracked.shapes)
+    n_frames = tracked.n_frames
     if n_frames == 0:
         raise SegmentError(f"{path}: the video has no frames")
     check_agent_count(tracked.detected, n_agents, config.agents_mode, path)
-    found = int(np.isfinite(np.array(tracked.cx, float)).sum())
+    found = int(np.isfinite(tracked.column(tracked.shape["cx"])).sum())
     if found == 0:
         raise no_animal_error(path, n_frames, model)
 
@@ -398,12 +436,12 @@ def _relink(
 ) -> tuple[np.ndarray, list[tuple[int, tuple[int, ...]]]]:
     """The final slot of each provisional slot per frame, and the swaps (:func:`relink`)."""
     if not config.relink:
-        return np.tile(np.arange(n_agents), (len(tracked.shapes), 1)), []
+        return np.tile(np.arange(n_agents), (tracked.n_frames, 1)), []
     return relink(
-        np.array(tracked.cx, float),
-        np.array(tracked.cy, float),
-        np.array(tracked.features, float),
-        np.array(tracked.groups, int),
+        tracked.column(tracked.shape["cx"]).copy(),
+        tracked.column(tracked.shape["cy"]).copy(),
+        tracked.features(),
+        tracked.column(tracked.groups).astype(int),
         math.sqrt(model.animal_area),
         margin=config.relink_margin,
     )
@@ -431,10 +469,10 @@ def _track_rows(
     """The tracks of every frame (context frames included) in their final slots."""
     swap_frames = {t for t, _ in swaps}
     rows = TrackRows(video_id, heading_lag(fps))
-    for t, row in enumerate(tracked.shapes):
+    for t in range(tracked.n_frames):
         final = [None] * n_agents
-        for s, item in enumerate(row):
-            final[mapping[t, s]] = item
+        for s in range(n_agents):
+            final[mapping[t, s]] = tracked.row(t, s)
         for slot, (shape, score, flags, axis) in enumerate(final, start=1):
             if t in swap_frames:
                 flags |= RELINKED
