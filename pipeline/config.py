@@ -96,6 +96,15 @@ def _type_name(t: Any) -> str:
     return getattr(t, "__name__", str(t))
 
 
+def _alternative_name(t: Any) -> str:
+    """How one alternative of a union reads in an error: a type, ``null`` or a literal's values."""
+    if t is type(None):
+        return "null"
+    if typing.get_origin(t) is Literal:
+        return " or ".join(repr(a) for a in typing.get_args(t))
+    return _type_name(t)
+
+
 def _check_value(value: Any, tp: Any, where: str) -> Any:
     """Check ``value`` against the annotation ``tp``; return it (lists become tuples where asked)."""
     origin = typing.get_origin(tp)
@@ -109,7 +118,7 @@ def _check_value(value: Any, tp: Any, where: str) -> Any:
                 return _check_value(value, alt, where)
             except ProjectError as exc:
                 errors.append(str(exc))
-        names = " or ".join("null" if a is type(None) else _type_name(a) for a in args)
+        names = " or ".join(_alternative_name(a) for a in args)
         raise ProjectError(f"{where}: expected {names}, got {value!r}")
     if tp is type(None):
         if value is None:
@@ -417,9 +426,10 @@ def _check_file_names(videos: list[VideoSpec], stages: typing.Sequence[Any], whe
     """Refuse a video id whose files would be (or overwrite) another file of a stage folder.
 
     Per-video artifacts (``<id>.parquet``, ``<id>.manifest.json``, ...) share each stage's
-    folder with the stage's own files (``history.parquet``, ``manifest.json``, ...): a video
-    called ``history`` would have its classify predictions overwritten by the stage's
-    history. Names are compared ignoring case, as case-insensitive disks do.
+    folder with the stage's own files (``history.parquet``, ``manifest.json``, ...): in a
+    global stage that writes both, a video called ``history`` would have its table
+    overwritten by the stage's history. Names are compared ignoring case, as
+    case-insensitive disks do.
     """
     for stage in stages:
         # file name (case folded) -> (video id or None for the stage itself, its description)

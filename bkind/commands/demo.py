@@ -30,11 +30,12 @@ DEMO_SYNTH = dict(
 #: CPU-sized stage settings shared by the demo's projects (see the README for the full ones).
 DEMO_STAGES: dict[str, dict[str, Any]] = {
     "segment": {"method": "background"},
-    # The discovery defaults (heading-aligned agent crops at 64 px), at a CPU budget.
+    # The discovery defaults (heading-aligned agent crops at 64 px), at a CPU budget: 300
+    # steps in 5 epochs of 60, on every device (steps: auto would train 5 x 60 as well).
     "discover": {
         "keypoints": 8,
         "frame_gap": 4,
-        "epochs": 5,
+        "steps": 300,
         "steps_per_epoch": 60,
         "curriculum_epoch": 2,
         "overlay_samples": 4,
@@ -54,7 +55,7 @@ VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
 
 QUICK_SYNTH = dict(frames=300, width=128, height=128)
 QUICK_STAGES = {
-    "discover": {"epochs": 2, "steps_per_epoch": 20, "curriculum_epoch": 1},
+    "discover": {"steps": 40, "steps_per_epoch": 20, "curriculum_epoch": 1},
     "classify": {"seeds": [42], "epochs": 2, "channels": [16, 16, 16], "window": 30},
 }
 
@@ -84,7 +85,7 @@ def write_variant(data_yaml: Path, out: Path, name: str, stages: dict[str, dict[
     """Write the project file of one demo variant, pointing at the synthetic data."""
     import yaml
 
-    from pipeline.store import atomic_write_bytes
+    from pipeline.project_file import write_project_file
 
     project = yaml.safe_load(data_yaml.read_text())
     base = data_yaml.parent
@@ -95,9 +96,7 @@ def write_variant(data_yaml: Path, out: Path, name: str, stages: dict[str, dict[
     project["workdir"] = str((out / "runs" / name).resolve())
     project["device"] = "cpu"
     project["stages"] = stages
-    path = out / f"{name}.yaml"
-    atomic_write_bytes(path, yaml.safe_dump(project, sort_keys=False).encode())
-    return path
+    return write_project_file(out / f"{name}.yaml", project)
 
 
 def run_demo(

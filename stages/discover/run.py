@@ -2,7 +2,7 @@
 
 Under ``torchrun`` every rank runs this function: each builds the same training pairs (in a
 cache folder of its own), trains its share of every global batch (see
-:mod:`stages.discover.train`), and rank 0 alone writes ``model.pt``, the history, the config and
+:mod:`stages.discover.ddp`), and rank 0 alone writes ``model.pt``, the history, the config and
 the pictures, and records them for the manifest.
 """
 
@@ -26,8 +26,10 @@ from pipeline.store import (
 )
 from pipeline.video import source_range
 from stages.discover import weight_files
+from stages.discover.checkpoint import json_config, model_file
 from stages.discover.data import VideoSource, build_training_data
-from stages.discover.train import json_config, local_batch_size, model_file, train
+from stages.discover.ddp import local_batch_size
+from stages.discover.train import train
 
 log = logging.getLogger(__name__)
 
@@ -89,12 +91,22 @@ def run(ctx: StageContext) -> None:
         if png.is_file():
             ctx.record_file(png)
     ctx.info.update(result.info)
-    # The final model is written: the intermediate checkpoint has served its purpose, and a
-    # forced re-run must train afresh.
-    shutil.rmtree(ctx.out_dir / "checkpoints", ignore_errors=True)
+    if result.info["stopped_by"] == "minutes":
+        # The run is done (its manifest says where it stopped); the checkpoint stays so that a
+        # re-run with a larger `minutes`, or none, continues from this step.
+        log.info(
+            "discover: stopped by the %g-minute limit; %s kept for a longer one",
+            cfg.minutes,
+            ctx.out_dir / "checkpoints",
+        )
+    else:
+        # The final model is written: the intermediate checkpoint has served its purpose, and
+        # a forced re-run must train afresh.
+        shutil.rmtree(ctx.out_dir / "checkpoints", ignore_errors=True)
     log.info(
-        "discover: %d steps, final loss %.4g, %s reconstruction loss",
+        "discover: %d of %d steps, final loss %.4g, %s reconstruction loss",
         result.info["steps"],
+        result.info["total_steps"],
         result.info["final_loss"],
         result.info["recon_loss"],
     )
