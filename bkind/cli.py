@@ -44,7 +44,13 @@ def build_parser() -> argparse.ArgumentParser:
             if exc.name == module:
                 continue  # command not part of this installation
             raise
-        p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip())
+        p = sub.add_parser(
+            name,
+            help=help_text,
+            description=(mod.__doc__ or help_text).strip(),
+            # The docstrings are wrapped already and their bullet lists must stay lists.
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
         mod.add_arguments(p)
         _add_log_options(p, "_after")
         p.set_defaults(_module=mod)

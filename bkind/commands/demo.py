@@ -1,7 +1,7 @@
 """Run the whole pipeline on an embedded synthetic dataset, on the CPU, and write the report.
 
 The demo makes a small synthetic video set of two identical mice with exact ground truth
-(``bkind synth``), then runs three projects on it that differ in one thing only:
+(``bkind synth``), then runs four projects on it that differ in one thing only:
 
 * ``bkind-multi``: keypoints discovered with per-agent masking (the method of this tool);
 * ``bkind``: the single-agent B-KinD baseline (``masking: none``);
@@ -13,7 +13,7 @@ The first three use gradient-boosted trees on windowed features (``classifier: g
 learn the rare behaviours of a small project where the 1D-conv baseline does not.
 
 It prints the headline figures (MAP of the behaviour classifier, %-MSE of the keypoint
-regression, and the mask-centroid baseline) and writes ``report.html`` with the three side
+regression, and the mask-centroid baseline) and writes ``report.html`` with the four side
 by side. Re-running it reuses every fresh stage.
 """
 

@@ -39,7 +39,6 @@ SEGMENT = "segment"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("project", help="project YAML file")
     parser.add_argument("--format", required=True, choices=list(FORMATS), help="output format")
     parser.add_argument("--out", required=True, metavar="DIR", help="folder for the exported files")

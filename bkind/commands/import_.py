@@ -48,7 +48,6 @@ def _options() -> dict[str, tuple[ImportOption, dict[str, list[str]]]]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.description = _description()
     parser.add_argument("format", choices=[f.name for f in IMPORTS], help="source format")
     parser.add_argument("src", help="; ".join(f"{f.name}: {f.source}" for f in IMPORTS))
