@@ -146,7 +146,10 @@ def test_without_masks_gt_there_are_no_mask_rows_but_the_report_shows_the_sheet(
     )
     assert found and base64.b64decode(found.group(1)) == sheet
     # the segment stage's quality verdict is shown (a warning line or that nothing is wrong)
-    assert "quality checks found nothing wrong" in html or "masks look wrong" in html
+    assert any(
+        words in html
+        for words in ("quality checks found nothing wrong", "masks look wrong", "may be swapped")
+    )
 
 
 def test_report_shows_the_segment_quality_warning(dataset, tmp_path):

@@ -233,7 +233,9 @@ def test_synth_world_same_appearance_touching(tmp_path):
     runner = Runner(project)
     video = project.videos[0]
     manifest = runner.run_unit(runner.stages["segment"], video.id)
-    assert "warning" not in manifest["info"]  # the mask-quality check sees nothing wrong
+    # The mask-quality check sees nothing wrong with the masks. (The mount bout is a long
+    # same-look merge the relinker cannot decide, so it may say the identities are unsure.)
+    assert "masks look wrong" not in manifest["info"].get("warning", "")
     pred = project.workdir / "segment" / f"{video.id}.masks.parquet"
     _, gt = read_masks(video.masks_gt)
     kernel = np.ones((3, 3), np.uint8)

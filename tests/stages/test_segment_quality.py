@@ -15,7 +15,7 @@ from bkind.project import Runner, load_project
 from evaluation.identity import mask_metrics
 from evaluation.mask_quality import QUALITY_SCHEMA, quality_warning
 from pipeline.masks import masks_table
-from stages.segment import ABSENT, TRACKS_SCHEMA
+from stages.segment import ABSENT, TRACKS_SCHEMA, UNCERTAIN
 from stages.segment.quality import ContactSheet, quality_table
 from tests.stages.test_segment import H, W, ellipse_world, run_segment, write_frames, write_project
 
@@ -175,6 +175,35 @@ def test_a_detection_that_sits_still_while_an_animal_is_seen_untracked_is_a_ghos
     )
     with pytest.raises(ValueError, match="v: 10 untracked-area values for 300 frames"):
         quality_table("v", _tracks(gone, walk), 2, 30.0, 400.0, np.zeros(10))
+
+
+def test_stretches_the_relinker_could_not_decide_warn_that_identities_may_be_swapped():
+    n = 300
+    walk = 20 + 0.8 * np.arange(n)
+    tracks = _tracks(walk, walk[::-1].copy())
+    flags = tracks.column("flags").to_numpy().copy()
+    frame = tracks.column("frame").to_numpy()
+    # Two undecided stretches, 20 frames each (both agents flagged, as the relinker does).
+    flags[((frame >= 100) & (frame < 120)) | ((frame >= 200) & (frame < 220))] |= UNCERTAIN
+    doubtful = tracks.set_column(
+        tracks.schema.get_field_index("flags"), "flags", pa.array(flags, pa.int32())
+    )
+    q = quality_table("v", doubtful, 2, 30.0, 400.0, np.zeros(n)).to_pandas().set_index("agent")
+    assert q.uncertain_runs.tolist() == [2, 2, 2]
+    assert q.uncertain.tolist() == pytest.approx([40 / 300] * 3)
+    assert quality_warning("v", pa.Table.from_pandas(q.reset_index())) == (
+        "video v: identities may be swapped: look-alike animals shared a blob and no cue told "
+        "them apart afterwards in 2 stretches (13% of frames); their slots may be exchanged "
+        "after any of them. The frames carry the UNCERTAIN flag in segment/v.tracks.parquet "
+        "and the worst are on segment/v.sheet.png"
+    )
+    # One short stretch (10 of 300 frames, under 5%) is not worth a warning.
+    flags = tracks.column("flags").to_numpy().copy()
+    flags[(frame >= 100) & (frame < 110)] |= UNCERTAIN
+    brief = tracks.set_column(
+        tracks.schema.get_field_index("flags"), "flags", pa.array(flags, pa.int32())
+    )
+    assert quality_warning("v", quality_table("v", brief, 2, 30.0, 400.0, np.zeros(n))) is None
 
 
 def test_contact_sheet_keeps_the_worst_and_evenly_spaced_frames():
