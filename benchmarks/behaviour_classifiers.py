@@ -9,7 +9,10 @@ source's cached features:
   discovery, so only the classifier differs);
 * ``discovered``: segment with its defaults, discover at a CPU budget (:data:`DISCOVER`:
   8 keypoints, frame gap 4, ``steps: 600``, the most ``steps: auto`` trains on a CPU), then
-  heatmaps and features with their defaults; the source's first row also pays for these.
+  heatmaps and features with their defaults; the source's first row also pays for these;
+* ``masks``: the baseline a keypoint source must beat: segment with its defaults and the
+  features stage's mask features only (area, centroid speed, elongation, centroid distance,
+  relative orientation of the mask ellipses), no keypoint of any kind.
 
 Prints one markdown row per source and classifier setting: MAP (mean +- std over the
 classifier seeds, then mean +- std over worlds), macro F1, bout F1, the smallest
@@ -58,6 +61,19 @@ DISCOVER: dict = {"keypoints": 8, "frame_gap": 4, "steps": 600, "steps_per_epoch
 SOURCES: dict[str, dict[str, dict]] = {
     "gt": {"features": {"source": "gt", "mask_features": False}},
     "discovered": {"segment": {}, "discover": DISCOVER, "heatmaps": {}, "features": {}},
+    # Keypoint columns off: the stage still reads the ground-truth keypoints (source: gt),
+    # but makes no feature of them but their gap flags, constant 0 on ground truth.
+    "masks": {
+        "segment": {},
+        "features": {
+            "source": "gt",
+            "positions": False,
+            "speed": False,
+            "distances": False,
+            "angles": False,
+            "mask_features": True,
+        },
+    },
 }
 #: Stage groups timed separately (the rest of a run is classify + predict + evaluate).
 UPSTREAM = ("segment", "discover", "heatmaps", "features")
@@ -198,6 +214,15 @@ def print_tables(df: pd.DataFrame, args: argparse.Namespace) -> None:
                 f"{a[both].mean() / b[both].mean():.3f} (ratio of the means over worlds "
                 f"{list(both)}; per world {per})"
             )
+    if {"discovered", "masks"} <= set(df.source):
+        # The claim keypoints must carry: more than the masks alone, world by world.
+        print("\n| classifier | world | MAP discovered | MAP masks only | difference |")
+        print("|---|---|---:|---:|---:|")
+        for name in args.rows:
+            a = df[(df.source == "discovered") & (df.row == name)].set_index("world").MAP
+            b = df[(df.source == "masks") & (df.row == name)].set_index("world").MAP
+            for w in a.index.intersection(b.index):
+                print(f"| {name} | {w} | {a[w]:.3f} | {b[w]:.3f} | {a[w] - b[w]:+.3f} |")
 
 
 DISCOVER_RUN = dict(DISCOVER)
