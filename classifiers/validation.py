@@ -99,7 +99,11 @@ def choose_thresholds(
     """Per behaviour, the probability threshold with the best F1 on ``(y, probs)``.
 
     Returns ``(thresholds, f1)`` of shape ``(C,)``; the background behaviour ``other`` and a
-    behaviour with no validation frame keep 0.5 (and F1 NaN).
+    behaviour with no validation frame keep 0.5 (and F1 NaN). So does a behaviour whose best
+    cut is no better than calling every frame that behaviour: the classifier ranks its
+    validation frames no better than chance, and a near-zero threshold would make
+    :func:`decide` give it every frame where its probability is above 0 (the demo's ground
+    truth with ``validation: 0.2`` chose 0.0 for attack, at validation F1 0.04).
     """
     n_classes = probs.shape[1]
     thresholds, best = np.full(n_classes, 0.5), np.full(n_classes, np.nan)
@@ -115,7 +119,9 @@ def choose_thresholds(
         # Only where the next probability is lower is "p >= this value" a real cut.
         last = np.concatenate([p[1:] < p[:-1], [True]])
         k = int(np.flatnonzero(last)[np.argmax(f1[last])])
-        thresholds[c], best[c] = p[k], f1[k]
+        everything = 2 * truth.sum() / (len(p) + truth.sum())  # F1 of "every frame is c"
+        if f1[k] > everything + 1e-12 and predicted[k] < len(p):
+            thresholds[c], best[c] = p[k], f1[k]
     return thresholds, best
 
 

@@ -54,6 +54,21 @@ def test_thresholds_maximise_f1_and_decide_applies_them():
     np.testing.assert_array_equal(decide(p, None, 2), p.argmax(1))
 
 
+def test_a_cut_no_better_than_calling_every_frame_keeps_the_default_threshold():
+    # Behaviour 0's two validation frames get its lowest probabilities: the best cut takes
+    # every frame (F1 0.4, what "all frames are 0" scores), a threshold of 0.0 that would
+    # hand behaviour 0 every frame in decide().
+    y = np.array([0, 0, 1, 1, 1, 2, 2, 2])
+    p = np.array(
+        [[0.0, 0.1, 0.9], [0.0, 0.1, 0.9], [0.3, 0.6, 0.1], [0.3, 0.6, 0.1], [0.2, 0.7, 0.1]]
+        + [[0.3, 0.1, 0.6], [0.4, 0.0, 0.6], [0.2, 0.0, 0.8]]
+    )
+    cut, f1 = choose_thresholds(y, p, other=2)
+    assert cut[0] == 0.5 and np.isnan(f1[0])
+    assert cut[1] == pytest.approx(0.6) and f1[1] == pytest.approx(1.0)
+    np.testing.assert_array_equal(decide(p, cut, 2), [2, 2, 1, 1, 1, 2, 2, 2])
+
+
 def test_early_stopping_stops_and_keeps_the_best_epoch():
     torch.set_num_threads(1)
     train, _ = _data()
