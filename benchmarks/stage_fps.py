@@ -20,8 +20,9 @@ Videos:
 
 heatmaps and predict need a trained model. Their speed does not depend on how well it was
 trained, so the training stages run at a small budget (:data:`TRAINING`: discover
-``steps: 20``; classify at its defaults unless ``--classify-epochs``); every other setting of
-every stage, the model shapes included, is the default.
+``steps: 20``, classify ``epochs: 3`` of its 15; ``--steps`` and ``--classify-epochs`` change
+them); every other setting of every stage, the model shapes (and classify's five seeds)
+included, is the default.
 
 Usage::
 
@@ -55,7 +56,7 @@ INFERENCE = ("segment", "heatmaps", "features", "predict")
 #: The settings that are not the defaults: the training budgets, nothing else.
 TRAINING: dict[str, dict] = {
     "discover": {"steps": 20},
-    "classify": {},
+    "classify": {"epochs": 3},
 }
 
 FLY_VIDEOS = ("fly_pair_3000.mp4", "centered_pair_low_quality.mp4")
@@ -218,9 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--synth-frames", type=int, default=1800, help="frames per synthetic video")
     ap.add_argument("--size", type=int, default=320, help="synthetic frame side in px")
     ap.add_argument("--steps", type=int, default=TRAINING["discover"]["steps"])
-    ap.add_argument(
-        "--classify-epochs", type=int, default=None, help="classify epochs (default: its own)"
-    )
+    ap.add_argument("--classify-epochs", type=int, default=None, help="classify epochs (default 3)")
     ap.add_argument("--no-flies", action="store_true", help="only the synthetic world")
     ap.add_argument("--data", type=Path, default=None, help="folder of the fly videos")
     ap.add_argument("--workdir", type=Path, default=ROOT / "runs" / "stage_fps")

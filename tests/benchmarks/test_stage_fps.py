@@ -34,7 +34,7 @@ def test_synthetic_tables(tmp_path, capsys, monkeypatch):
     assert header[:4] == ["video", "frames", "video fps", "stage"]
     stages = ["decode only", "segment", "heatmaps", "features", "predict"]
     assert [(r[0], r[3]) for r in body] == [(v, s) for v in ("synth00", "synth01") for s in stages]
-    for video, frames, fps, stage, note, seconds, rate, real, ratio in body:
+    for _video, frames, fps, stage, note, seconds, rate, real, ratio in body:
         assert frames == "32" and fps == "30"
         rate = float(rate.split(" (")[0])
         assert float(seconds) >= 0 and rate > 0
