@@ -35,6 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.machine import cpu_name  # noqa: E402
+from pipeline.project_file import write_project_file  # noqa: E402
 
 #: CPU-sized settings: training at a fixed small budget (it does not grow with the video).
 STAGES = {
@@ -114,10 +115,8 @@ def write_projects(data: Path, frames: int) -> dict[str, Path]:
     ]
     out = {}
     for name, vids in (("short", base["videos"]), ("long", videos)):
-        path = data / f"{name}.yaml"
         doc = dict(base, workdir=f"work_{name}", stages=STAGES, videos=vids)
-        path.write_text(yaml.safe_dump(doc, sort_keys=False))
-        out[name] = path
+        out[name] = write_project_file(data / f"{name}.yaml", doc)
     return out
 
 
