@@ -261,9 +261,18 @@ def build_training_data(
                     f"video {src.video} is {img.shape[1]}x{img.shape[0]}"
                 )
             if crop:
+                reduced: dict = {}  # this frame's area-reduced copy, shared by its crops
                 for a, wf, r in by_frame.get((vi, f), []):
                     images[r], labels[r], _ = agent_crop(
-                        img, lab, a, poses[(wf, a)], crop_size, size, cfg.align, cfg.isolate
+                        img,
+                        lab,
+                        a,
+                        poses[(wf, a)],
+                        crop_size,
+                        size,
+                        cfg.align,
+                        cfg.isolate,
+                        reduced,
                     )
             else:
                 r = row[(vi, f, 0, f)]

@@ -106,22 +106,52 @@ def crop_affine(cx: float, cy: float, theta: float, crop_size: float, out_size: 
     return Affine(np.concatenate([a, b[:, None]], axis=1))
 
 
-def warp_image(img: np.ndarray, affine: Affine, size: int) -> np.ndarray:
+def warp_image(
+    img: np.ndarray, affine: Affine, size: int, reduced: dict | None = None
+) -> np.ndarray:
     """Resample an image (H, W[, C]) uint8 into a ``size`` square through ``affine``.
 
     When the map shrinks the image by more than 1.5x, the frame is first reduced with area
     averaging (and the map adjusted exactly), so small inputs do not alias.
+
+    ``reduced``: a dict the caller keeps for this one image, to which its area-reduced copies
+    are added by size. The reduction of a whole large frame costs more than the crop itself
+    (17 ms for a 1024 px frame, against well under 1 ms for the warp), so several crops of one
+    frame at one scale (its agents, or the windows of several frames) share it; the result is
+    the same as without the dict.
     """
     h, w = img.shape[:2]
     s = affine.scale()
     if s < 1 / 1.5:
         nw, nh = max(1, round(w * s)), max(1, round(h * s))
-        small = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
+        small = None if reduced is None else reduced.get((nw, nh))
+        if small is None:
+            small = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
+            if reduced is not None:
+                reduced[(nw, nh)] = small
         affine = resize_affine(w, h, nw, nh).inverse().then(affine)
         img = small
     return cv2.warpAffine(
         img, affine.matrix, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
     )
+
+
+def reduce_frame(img: np.ndarray, crop_size: float, out_size: int) -> dict:
+    """The per-frame dict of :func:`warp_image` for crops of ``crop_size`` frame pixels to
+    ``out_size``, filled in advance: the frame's area-reduced copy, or empty when such crops
+    warp the frame directly.
+
+    The heatmaps stage makes it in its decoding thread, so the reduction runs beside the
+    model. A crop whose map rounds to another size (its rotation changes the scale in the
+    last digits) reduces the frame itself, so the result is always that of :func:`warp_image`
+    alone.
+    """
+    h, w = img.shape[:2]
+    s = out_size / crop_size
+    if s >= 1 / 1.5:
+        return {}
+    nw, nh = max(1, round(w * s)), max(1, round(h * s))
+    return {(nw, nh): cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)}
 
 
 def warp_labels(labels: np.ndarray, affine: Affine, size: int) -> np.ndarray:
@@ -212,6 +242,7 @@ def agent_crop(
     out_size: int,
     align: str,
     isolate: bool = False,
+    reduced: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, Affine]:
     """Crop one agent: image, its own 0/1 mask (other agents excluded) and the frame->crop map.
 
@@ -219,10 +250,11 @@ def agent_crop(
     the agent faces +x); ``labels`` may be of another frame than ``pose`` (the training pairs
     of ``crop_window: same`` cut frame t+T with the window of frame t). ``isolate``: the other
     agents' pixels take the median colour of the crop's background (pixels outside every
-    mask; black when there are none).
+    mask; black when there are none). ``reduced``: the per-frame dict of :func:`warp_image`,
+    for several crops of one ``frame``.
     """
     affine = crop_affine(pose.cx, pose.cy, crop_angle(pose, align), crop_size, out_size)
-    img = warp_image(frame, affine, out_size)
+    img = warp_image(frame, affine, out_size, reduced)
     own = warp_labels((labels == agent).astype(np.uint8), affine, out_size)
     if isolate:
         others = warp_labels(((labels > 0) & (labels != agent)).astype(np.uint8), affine, out_size)

@@ -92,6 +92,7 @@ def predict(
     label_maps: np.ndarray,
     n_agents: int,
     tracks: dict[str, np.ndarray] | None = None,
+    reduced: list[dict] | None = None,
 ) -> dict[str, np.ndarray]:
     """Keypoints of a batch of frames, in original frame pixels.
 
@@ -112,6 +113,9 @@ def predict(
         NaN = agent absent. ``heading`` is needed, and the whole argument required, when the
         model was trained with ``align: heading`` (the heading's sign comes from the motion
         over time, which one frame's label map cannot give); otherwise it may be left out.
+    reduced
+        Crop mode only: per frame, the dict of :func:`stages.discover.geometry.reduce_frame`
+        made in advance (the same result as without it, sooner).
 
     Returns
     -------
@@ -146,6 +150,8 @@ def predict(
         jobs: list[tuple[int, int, Affine]] = []
         crops, owns = [], []
         for i in range(b):
+            # Frame i's area-reduced copy, shared by its agents' crops.
+            shared: dict = {} if reduced is None else reduced[i]
             for a in range(1, n_agents + 1):
                 pose = _pose(label_maps[i], a, i, tracks)
                 if pose is None:
@@ -159,6 +165,7 @@ def predict(
                     size,
                     config["align"],
                     bool(config.get("isolate", False)),  # models from before the option
+                    shared,
                 )
                 jobs.append((i, a - 1, affine.inverse()))
                 crops.append(img)

@@ -7,8 +7,10 @@ bounded (see ``benchmarks/heatmaps_throughput.py``).
 
 The fast path (all of it also correct on a CPU): a background thread decodes up to
 ``prefetch`` batches ahead (:func:`prefetched`; OpenCV's video and PNG decoders release the
-GIL, so decoding runs in parallel with the model, and no frame is copied between processes);
-on CUDA the network runs under bf16 autocast (``precision``) in the channels_last layout, and
+GIL, so decoding runs in parallel with the model, and no frame is copied between processes),
+and for a crop model also makes each frame's area-reduced copy there (:func:`with_reductions`:
+on a 1024 px frame that reduction costs as much as the model's forward pass on its crops); on
+CUDA the network runs under bf16 autocast (``precision``) in the channels_last layout, and
 optionally compiled (``compile``). The stage records its frames per second and how long it
 waited for decoded input (``input_wait_seconds``: near 0 means decoding keeps up).
 """
@@ -85,6 +87,20 @@ def paired_batches(
             np.stack([img for _, img in chunk_f]),
             np.stack([lab for _, lab in chunk_m]),
         )
+
+
+def with_reductions(
+    batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], model_config: dict
+) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, list[dict] | None]]:
+    """``batches`` with each frame's area-reduced copy for the model's crops (``None`` when the
+    model reads whole frames): made where the batches are, in the decoding thread."""
+    from stages.discover.geometry import reduce_frame
+
+    crop = model_config.get("input") == "crop"
+    size, crop_size = int(model_config["image_size"]), model_config.get("crop_size")
+    for frames, images, labels in batches:
+        reduced = [reduce_frame(img, float(crop_size), size) for img in images] if crop else None
+        yield frames, images, labels, reduced
 
 
 class _Failure:
@@ -191,8 +207,8 @@ def rows_table(
     ``x y confidence var_x var_y cov_xy``, a (B, N) bool ``present`` and the (N,) agent ids
     ``agents`` (slots 1..N, or 0 for the whole-frame keypoints of ``masking: none``). Values
     of absent agents become NaN and get :data:`FLAG_ABSENT`; ``in_mask`` (B, N) bool says which
-    agents have pixels in the original label map, so an absent agent that does gets
-    :data:`FLAG_MASK_TOO_SMALL` as well.
+    agents have pixels in the original label map (read for absent agents only), so an absent
+    agent that does gets :data:`FLAG_MASK_TOO_SMALL` as well.
     """
     b, n, k = np.shape(pred["x"])
     agents = np.asarray(pred["agents"], dtype=np.int16).reshape(n)
@@ -232,7 +248,10 @@ def run(ctx: StageContext) -> None:
         # The heading's sign comes from the motion over the whole track, not one label map.
         tracks = tracks_by_frame(ctx.read_table("segment", "tracks"), n_agents)
     batches = prefetched(
-        paired_batches(video.source, ctx.upstream_path("segment", "masks"), cfg.batch_size),
+        with_reductions(
+            paired_batches(video.source, ctx.upstream_path("segment", "masks"), cfg.batch_size),
+            model_config,
+        ),
         cfg.prefetch,
     )
     n_batches = -(-info.n_frames // cfg.batch_size) if info.n_frames > 0 else None
@@ -254,17 +273,30 @@ def run(ctx: StageContext) -> None:
             wait += time.perf_counter() - t_wait
             if batch is None:
                 break
-            frames, images, labels = batch
+            frames, images, labels, reduced = batch
             pred = predict(
-                model, model_config, images, labels, n_agents, tracks=select_tracks(tracks, frames)
+                model,
+                model_config,
+                images,
+                labels,
+                n_agents,
+                tracks=select_tracks(tracks, frames),
+                reduced=reduced,
             )
+            present = np.asarray(pred["present"], dtype=bool)
+            agents = np.asarray(pred["agents"])
             in_mask = None
-            if np.all(np.asarray(pred["agents"]) > 0):
-                in_mask = np.stack([(labels == a).any(axis=(1, 2)) for a in pred["agents"]], 1)
-                too_small += int((in_mask & ~np.asarray(pred["present"], dtype=bool)).sum())
+            if np.all(agents > 0):
+                # Only an absent agent's flag depends on whether its label map has pixels, so
+                # only those are looked up (a whole-frame comparison per agent and frame costs
+                # more than a crop on large frames).
+                in_mask = np.zeros_like(present)
+                for i, n in zip(*np.nonzero(~present), strict=True):
+                    in_mask[i, n] = (labels[i] == agents[n]).any()
+                too_small += int(in_mask.sum())
             writer.write(rows_table(video.id, frames, pred, in_mask))
             n_frames += len(frames)
-            absent += int((~np.asarray(pred["present"], dtype=bool)).sum())
+            absent += int((~present).sum())
     seconds = time.perf_counter() - t0
     ctx.info.update(
         {

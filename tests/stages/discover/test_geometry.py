@@ -13,6 +13,7 @@ from stages.discover.geometry import (
     letterbox_affine,
     letterbox_image,
     mask_pose,
+    reduce_frame,
     warp_image,
 )
 
@@ -95,6 +96,25 @@ def test_warp_image_with_downscale_keeps_points_exact():
     affine = crop_affine(260.0, 150.0, 0.7, 300.0, 48)  # shrinks 6x: area pre-reduction path
     img = warp_image(frame, affine, 48)
     assert np.allclose(_centroid(img), affine.apply(np.array([250.0, 140.0])), atol=0.2)
+
+
+def test_shared_frame_reduction_gives_the_same_crops():
+    rng = np.random.default_rng(3)
+    frame = rng.integers(0, 256, (400, 420, 3), dtype=np.uint8)
+    labels = np.zeros((400, 420), np.uint8)
+    labels[100:160, 80:200], labels[250:320, 240:300] = 1, 2
+    poses = {a: mask_pose(labels == a) for a in (1, 2)}
+    alone = [agent_crop(frame, labels, a, poses[a], 150.0, 48, "major_axis") for a in (1, 2)]
+    for shared in ({}, reduce_frame(frame, 150.0, 48)):
+        crops = [
+            agent_crop(frame, labels, a, poses[a], 150.0, 48, "major_axis", reduced=shared)
+            for a in (1, 2)
+        ]
+        assert len(shared) == 1  # one reduction of the frame, for both agents
+        for (img, own, aff), (img0, own0, aff0) in zip(crops, alone, strict=True):
+            assert np.array_equal(img, img0) and np.array_equal(own, own0)
+            assert np.array_equal(aff.matrix, aff0.matrix)
+    assert reduce_frame(frame, 60.0, 48) == {}  # a 1.25x shrink warps the frame directly
 
 
 def test_covariance_maps_like_the_points():
