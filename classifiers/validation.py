@@ -57,7 +57,9 @@ def split_validation(
     -------
     (train, validation)
         Two lists of target arrays like ``targets``, with ``-1`` where a frame is not in that
-        part. Both parts are non-empty.
+        part. Both parts are non-empty, and every behaviour of the labelled frames keeps train
+        frames: a block whose validation (with its guards) would take the last of them stays
+        in training, so a behaviour with a single bout is never validated on.
     """
     if not 0 < share < 1:
         raise ValueError(f"validation share must be in (0, 1), got {share}")
@@ -74,21 +76,30 @@ def split_validation(
             "a validation share (use longer videos or validation: 0)"
         )
     order = np.random.default_rng(seed).permutation(len(labelled))
-    chosen, held = [], 0
+    train = [np.asarray(y).copy() for y in targets]
+    val = [np.full(len(y), UNUSED, dtype=np.asarray(y).dtype) for y in targets]
+    n_classes = 1 + max(int(np.max(y, initial=-1)) for y in train)
+    left = sum(np.bincount(y[y >= 0], minlength=n_classes) for y in train)
+    held = 0
     for j in order[:-1]:  # at least one block stays for training
         if held >= share * total:
             break
-        chosen.append(labelled[j])
-        held += labelled[j][3]
-    train = [np.asarray(y).copy() for y in targets]
-    val = [np.full(len(y), UNUSED, dtype=np.asarray(y).dtype) for y in targets]
-    for i, a, b, _ in chosen:
+        i, a, b, n = labelled[j]
+        lo, hi = max(0, a - guard), min(len(train[i]), b + guard)
+        lost = np.bincount(train[i][lo:hi][train[i][lo:hi] >= 0], minlength=n_classes)
+        if ((left > 0) & (left <= lost)).any():
+            # It would take every train frame of a behaviour: the classifier could not learn
+            # it at all (a rare behaviour with one or two bouts is the usual case).
+            continue
         val[i][a:b] = targets[i][a:b]
-        train[i][max(0, a - guard) : min(len(train[i]), b + guard)] = UNUSED
-    if not any((t >= 0).any() for t in train):
+        train[i][lo:hi] = UNUSED
+        left -= lost
+        held += n
+    if held == 0:
         raise BkindError(
-            f"no train frame is left outside the validation blocks and their {guard}-frame "
-            "guards (use longer videos, a smaller window or validation: 0)"
+            f"no block of the train videos can be held out for validation without taking, "
+            f"with its {guard}-frame guards, every train frame of some behaviour (use longer "
+            "videos, a smaller window or validation: 0)"
         )
     return train, val
 

@@ -35,8 +35,21 @@ def test_the_validation_share_refuses_what_it_cannot_split():
         split_validation([np.zeros(100, int)], 1.0, 5, 0)
     with pytest.raises(ValueError, match="labelled block"):
         split_validation([np.full(100, -1)], 0.2, 5, 0)
-    with pytest.raises(ValueError, match="no train frame is left"):
+    with pytest.raises(ValueError, match="every train frame of some behaviour"):
         split_validation([np.repeat([0, 1], 50)], 0.2, 100, 0)
+
+
+def test_the_validation_share_leaves_every_behaviour_train_frames():
+    # Mostly "other" (0); behaviour 1 has one bout, behaviour 2 two: 1 is never validated on,
+    # and at most one bout of 2 is.
+    y = np.zeros(3000, int)
+    y[1400:1440], y[300:330], y[2500:2530] = 1, 2, 2
+    for seed in range(20):
+        fit, val = split_validation([y], 0.3, 10, seed)
+        for c in (0, 1, 2):
+            assert (fit[0] == c).any(), (seed, c)
+        assert not (val[0] == 1).any()
+    assert any((split_validation([y], 0.3, 10, s)[1][0] == 2).any() for s in range(20))
 
 
 def test_thresholds_maximise_f1_and_decide_applies_them():
