@@ -28,9 +28,11 @@ Data handling:
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import math
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -139,7 +141,9 @@ class WindowedVideos:
 class Conv1DClassifier:
     """A trained classifier: network, normaliser and parameters.
 
-    Use :func:`train_conv1d` to make one and :meth:`predict_proba` to apply it.
+    Use :func:`train_conv1d` to make one and :meth:`predict_proba` to apply it. ``history``
+    and ``info`` describe its training (see :func:`train_conv1d`); they are not in
+    :meth:`state`.
     """
 
     net: Conv1DNet
@@ -147,6 +151,7 @@ class Conv1DClassifier:
     params: Conv1DParams
     n_classes: int
     history: list[dict] = field(default_factory=list)
+    info: dict = field(default_factory=dict)
 
     @torch.no_grad()
     def predict_proba(
@@ -219,6 +224,8 @@ def train_conv1d(
     device: str = "cpu",
     validation: Sequence[np.ndarray] | None = None,
     patience: int = 3,
+    steps: int | None = None,
+    minutes: float | None = None,
 ) -> Conv1DClassifier:
     """Train the classifier on the frames of the given (train) videos.
 
@@ -244,12 +251,24 @@ def train_conv1d(
         the epoch with the lowest validation loss are kept. Single-label only.
     patience
         Epochs without a lower validation loss before training stops.
+    steps
+        Optimiser steps to train, in ``ceil(steps / steps_per_epoch)`` epochs of
+        :meth:`~classifiers.params.Conv1DParams.steps_per_epoch` steps (the last one possibly
+        short: it trains on the first batches of its shuffled order, and still gets its
+        history row and validation loss). ``None``: ``params.epochs`` whole epochs.
+    minutes
+        A wall-time limit, checked after every step: the first step past it ends the epoch
+        and training. It makes the result depend on the machine. ``None``: no limit.
 
     Returns
     -------
     Conv1DClassifier
-        With ``history``: one dict per epoch (seed, epoch, loss, val_loss (NaN without
-        validation), best (the kept epoch), seconds).
+        With ``history``: one dict per epoch (seed, epoch, steps (optimiser steps run by the
+        end of the epoch), loss, val_loss (NaN without validation), best (the kept epoch),
+        seconds); and ``info``: ``total_steps`` (the budget), ``steps`` (run), ``epoch`` (the
+        last one run), ``kept_epoch``, ``stopped_by`` (``schedule``: the ``params.epochs``
+        epochs ran; ``steps``: a ``steps`` budget other than that schedule ran; ``early_stop``;
+        ``minutes``) and ``wall_seconds``.
     """
     params = params or Conv1DParams()
     if len(features) != len(targets) or not features:
@@ -280,6 +299,10 @@ def train_conv1d(
     positions = np.concatenate([data.positions(i, k) for i, k in enumerate(keep)])
     if len(positions) == 0:
         raise ValueError("no labelled train frame")
+    if len(positions) == 1:
+        raise ValueError("one labelled train frame: BatchNorm cannot train on a single sample")
+    if steps is not None and steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
     target_all = target_all.to(device)
     offsets = torch.as_tensor(params.offsets, device=device)
     if validation is not None:
@@ -294,59 +317,108 @@ def train_conv1d(
         if len(val_positions) == 0:
             raise ValueError("the validation share holds no labelled frame")
 
+    spe = params.steps_per_epoch(len(positions))
+    schedule = params.epochs * spe
+    total = schedule if steps is None else steps
+    limit = None if minutes is None else 60.0 * minutes
     net = Conv1DNet(n_features, n_classes, params).to(device)
     optimiser = torch.optim.Adam(net.parameters(), lr=params.lr)
     loss_fn = loss_function(target_all, n_classes, params)
     history = []
     best_loss, best_state, best_epoch = np.inf, None, -1
-    for epoch in progress(range(params.epochs), desc=f"classify seed {seed}", total=params.epochs):
-        net.train()
-        t0 = time.perf_counter()
-        order = rng.permutation(len(positions))
-        total, count = 0.0, 0
-        for s in range(0, len(order), params.batch_size):
-            batch = order[s : s + params.batch_size]
-            if len(batch) < 2:
-                continue  # BatchNorm cannot train on a single sample
+    step, stopped_by = 0, "schedule" if total == schedule else "steps"
+    loss_sum, count = 0.0, 0
+    origin = t0 = time.perf_counter()
+    net.train()
+    batches = _batches(rng, len(positions), params.batch_size, spe, total)
+    with contextlib.closing(
+        progress(batches, desc=f"classify seed {seed}", total=total, unit="step")
+    ) as bar:
+        for epoch, batch in bar:
             logits = net(data.gather(positions[batch], offsets))
             loss = loss_fn(logits, target_all[torch.as_tensor(batch, device=device)])
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
-            total += float(loss.detach()) * len(batch)
+            loss_sum += float(loss.detach()) * len(batch)
             count += len(batch)
-        val_loss = np.nan
-        if validation is not None:
-            val_loss = _mean_loss(net, data, val_positions, val_targets, offsets, loss_fn, params)
-            if val_loss < best_loss:
-                best_loss, best_epoch = val_loss, epoch
-                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-        history.append(
-            {
-                "seed": seed,
-                "epoch": epoch,
-                "loss": total / max(count, 1),
-                "val_loss": val_loss,
-                "seconds": time.perf_counter() - t0,
-            }
-        )
-        logger.debug("seed %d epoch %d loss %.4f", seed, epoch, history[-1]["loss"])
-        if validation is not None and epoch - best_epoch >= patience:
-            logger.info(
-                "seed %d: validation loss not lower for %d epochs; stopping at epoch %d and "
-                "keeping epoch %d",
-                seed,
-                patience,
-                epoch,
-                best_epoch,
+            step += 1
+            if limit is not None and step < total and time.perf_counter() - origin >= limit:
+                stopped_by = "minutes"
+            if step % spe and step < total and stopped_by != "minutes":
+                continue
+            # The end of an epoch (or of a short last one): its history row and validation.
+            val_loss = np.nan
+            if validation is not None:
+                val_loss = _mean_loss(
+                    net, data, val_positions, val_targets, offsets, loss_fn, params
+                )
+                if val_loss < best_loss:
+                    best_loss, best_epoch = val_loss, epoch
+                    best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+                net.train()
+            history.append(
+                {
+                    "seed": seed,
+                    "epoch": epoch,
+                    "steps": step,
+                    "loss": loss_sum / count,
+                    "val_loss": val_loss,
+                    "seconds": time.perf_counter() - t0,
+                }
             )
-            break
+            logger.debug("seed %d epoch %d loss %.4f", seed, epoch, history[-1]["loss"])
+            loss_sum, count, t0 = 0.0, 0, time.perf_counter()
+            if stopped_by == "minutes":
+                logger.info(
+                    "seed %d: out of time: the %.3g-minute limit stopped training at step %d "
+                    "of %d, in epoch %d",
+                    seed,
+                    minutes,
+                    step,
+                    total,
+                    epoch,
+                )
+                break
+            if validation is not None and epoch - best_epoch >= patience and step < total:
+                stopped_by = "early_stop"
+                logger.info(
+                    "seed %d: validation loss not lower for %d epochs; stopping at epoch %d and "
+                    "keeping epoch %d",
+                    seed,
+                    patience,
+                    epoch,
+                    best_epoch,
+                )
+                break
     if best_state is not None:
         net.load_state_dict(best_state)
-    kept = best_epoch if validation is not None else len(history) - 1
+    kept = best_epoch if validation is not None else history[-1]["epoch"]
     for row in history:
         row["best"] = row["epoch"] == kept
-    return Conv1DClassifier(net.cpu(), normaliser, params, n_classes, history)
+    info = {
+        "total_steps": total,
+        "steps": step,
+        "epoch": history[-1]["epoch"],
+        "kept_epoch": kept,
+        "stopped_by": stopped_by,
+        "wall_seconds": round(time.perf_counter() - origin, 2),
+    }
+    return Conv1DClassifier(net.cpu(), normaliser, params, n_classes, history, info)
+
+
+def _batches(
+    rng: np.random.Generator, n_frames: int, batch_size: int, spe: int, total: int
+) -> Iterator[tuple[int, np.ndarray]]:
+    """(epoch, frame indices) of ``total`` steps, ``spe`` per epoch, each epoch reshuffled.
+
+    An epoch's order is drawn when the epoch starts, as a loop over whole epochs draws it, so
+    a budget of whole epochs trains exactly what that loop did.
+    """
+    for epoch in range(math.ceil(total / spe)):
+        order = rng.permutation(n_frames)
+        for b in range(min(spe, total - epoch * spe)):
+            yield epoch, order[b * batch_size : (b + 1) * batch_size]
 
 
 @torch.no_grad()

@@ -254,8 +254,8 @@ def train_gbm(
     Returns
     -------
     GBMClassifier
-        With ``history``: one dict (seed, epoch: the number of iterations kept, loss: mean
-        train log-loss, val_loss (NaN without validation), best, seconds).
+        With ``history``: one dict (seed, epoch and steps: the number of iterations kept,
+        loss: mean train log-loss, val_loss (NaN without validation), best, seconds).
     """
     from sklearn.ensemble import HistGradientBoostingClassifier
 
@@ -325,6 +325,7 @@ def train_gbm(
         {
             "seed": seed,
             "epoch": len(trees),
+            "steps": len(trees),
             "loss": loss,
             "val_loss": _log_loss(clf, val["X_val"], val["y_val"]) if val else np.nan,
             "best": True,

@@ -80,6 +80,15 @@ class Conv1DParams:
         """Time steps per window."""
         return 2 * (self.window // self.stride) + 1
 
+    def steps_per_epoch(self, n_frames: int) -> int:
+        """Optimiser steps in one pass over ``n_frames`` train frames.
+
+        One step per batch of ``batch_size`` frames; a last batch of a single frame is
+        skipped, since BatchNorm cannot train on one sample.
+        """
+        full, rest = divmod(n_frames, self.batch_size)
+        return full + (rest >= 2)
+
 
 @dataclass(frozen=True)
 class GBMParams:

@@ -14,12 +14,21 @@ Outputs (``<workdir>/classify/``):
 * ``models.pt``: ``{"behaviours", "features", "classifier", "models": {seed: state}}`` (the
   classifier's ``state()``, plus ``thresholds`` with a validation share), enough to apply
   the classifiers to new videos; it loads with ``torch.load(..., weights_only=True)``;
-* ``history.parquet``: seed, epoch, loss (mean train cross-entropy), val_loss (on the
-  validation share; NaN without one), best (the epoch whose weights were kept), seconds;
+* ``history.parquet``: one row per epoch: seed, epoch, steps (optimiser steps run by the
+  end of the epoch; a seed's last row is the epoch it stopped at), loss (mean train
+  cross-entropy), val_loss (on the validation share; NaN without one), best (the epoch whose
+  weights were kept), seconds;
 * ``thresholds.parquet``: seed, behaviour, threshold, validation_f1: per-behaviour decision
   thresholds chosen on the validation share (no rows without one)
   (:func:`classifiers.validation.choose_thresholds`), which ``evaluate`` applies for the F1,
   the bouts and the ethogram.
+
+The budget: ``steps: auto`` trains conv1d's epoch schedule on CUDA and at most
+:data:`CPU_CLASSIFY_STEPS` steps of it per seed on a CPU (:meth:`ClassifyConfig.total_steps`),
+as ``stages.discover`` does with its ``CPU_STEPS``; ``minutes`` optionally limits the wall
+time. The manifest's ``info`` records the budget asked for, per seed the resolved
+``total_steps``, the ``steps`` run, the epoch it stopped at and the one kept, what stopped it
+(``stopped_by``), and ``wall_seconds``.
 
 The behaviours are the names in the train videos' label files plus ``other``, sorted with
 ``other`` last. A behaviour that only a test video's labels name is not one the classifier
@@ -29,6 +38,7 @@ can predict: ``evaluate`` scores it with probability 0 and says so in the report
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -46,6 +56,7 @@ HISTORY_SCHEMA = pa.schema(
     [
         ("seed", pa.int32()),
         ("epoch", pa.int32()),
+        ("steps", pa.int64()),
         ("loss", pa.float64()),
         ("val_loss", pa.float64()),
         ("best", pa.bool_()),
@@ -62,6 +73,26 @@ THRESHOLDS_SCHEMA = pa.schema(
 )
 
 
+CPU_CLASSIFY_STEPS = 300
+"""The most optimiser steps per seed that ``steps: auto`` trains conv1d for on a CPU.
+
+Measured 2026-12-18 12:18-12:22 UTC on a 2-core AMD EPYC without a GPU, shared (load average
+5.7-8.3 from ``uptime``), torch's default 2 threads as the stage uses them: one step at the
+defaults (batch 128, window 100 at stride 2, channels 128/64/32, 431 features, 7200 train
+frames of six videos) took 1.7-2.2 s of wall time (1.1 s of CPU time; with
+``OMP_NUM_THREADS=1``, 0.65-0.88 s). The six-video project's schedule is 15 epochs x 57 steps =
+855 steps per seed; five seeds in about 5 minutes would be about 30 steps per seed. The cap is
+higher: it is the smallest round number that keeps every schedule the project measured or
+tests whole, so their figures stand: the demo's conv1d project (1800 train frames, batch 128:
+15 steps an epoch x 8 epochs = 120 steps per seed) and the longest test schedule (300 steps:
+12 epochs x 25). At the load above it is 35% of the six-video schedule, about 45 minutes for
+five seeds (15-20 with one torch thread). For fewer steps on a CPU, set ``steps``."""
+
+STOP_ORDER = ("minutes", "early_stop", "steps", "schedule")
+"""What can stop a seed's training, the most telling first: the stage's ``stopped_by`` is the
+first of these that stopped any seed (``minutes`` first: it makes the result machine-dependent)."""
+
+
 @dataclass(frozen=True)
 class ClassifyConfig:
     """Settings of the ``classify`` stage (defaults: the CalMS21 baseline).
@@ -72,8 +103,28 @@ class ClassifyConfig:
         One classifier is trained per seed; metrics are reported as mean +- std over them.
     window, stride
         The classifier sees frames ``t - window .. t + window`` at this stride.
+    steps
+        conv1d's training budget per seed, in optimiser steps (one per batch of
+        ``batch_size`` train frames; :meth:`~classifiers.params.Conv1DParams.steps_per_epoch`).
+        A number: exactly that many steps, in ``ceil(steps / steps_per_epoch)`` epochs; the
+        last one may be short (it trains on the first batches of its shuffled order and still
+        gets its history row and validation loss), and ``epochs`` is then not used. ``auto``
+        (default): the epoch schedule, ``epochs x steps_per_epoch``, on CUDA; on a CPU at most
+        :data:`CPU_CLASSIFY_STEPS` of it (the full 15-epoch schedule of a six-video project
+        takes hours on 2 CPU cores). The choice is by device, never by wall time, so a result
+        is the same on every run of that device. Early stopping with ``validation`` still
+        applies inside the budget. The manifest records the budget asked for, the resolved
+        steps per seed and what stopped each seed. gbm trains ``gbm_iterations`` instead.
+    minutes
+        A wall-time limit on conv1d's training, over all seeds: each seed may train for an
+        equal share, ``minutes / len(seeds)``, so every seed gets a model. It is checked after
+        every optimiser step; the step past the share ends that seed's epoch and training, the
+        log says so, and the manifest says ``stopped_by: minutes``. It makes the result depend
+        on the machine and its load, so it is off unless asked for. ``None`` (default): no
+        limit. gbm does not use it.
     epochs, batch_size, lr
-        Adam training schedule.
+        Adam training schedule: ``epochs`` passes over the train frames make the budget of
+        ``steps: auto``.
     channels, kernel_size, dropout
         Convolution blocks.
     multilabel
@@ -108,6 +159,8 @@ class ClassifyConfig:
     seeds: tuple[int, ...] = (42, 43, 44, 45, 46)
     window: int = 100
     stride: int = 2
+    steps: int | Literal["auto"] = "auto"
+    minutes: float | None = None
     epochs: int = 15
     batch_size: int = 128
     lr: float = 1e-3
@@ -149,6 +202,26 @@ class ClassifyConfig:
             class_weight="balanced" if self.balanced() else "none",
         )
 
+    def total_steps(self, steps_per_epoch: int, device: str) -> int:
+        """conv1d's training budget per seed in steps, ``steps`` resolved for ``device``.
+
+        Parameters
+        ----------
+        steps_per_epoch
+            Steps in one pass over the seed's train frames.
+        device
+            ``cpu`` or ``cuda``.
+
+        Returns
+        -------
+        ``steps`` when it is a number; for ``auto``, ``epochs x steps_per_epoch``, on a CPU at
+        most :data:`CPU_CLASSIFY_STEPS`.
+        """
+        if self.steps != "auto":
+            return self.steps
+        schedule = self.epochs * steps_per_epoch
+        return schedule if device == "cuda" else min(schedule, CPU_CLASSIFY_STEPS)
+
     def gbm_params(self):
         """The :class:`~classifiers.params.GBMParams` of these settings."""
         from classifiers.params import GBMParams
@@ -170,6 +243,10 @@ class ClassifyConfig:
             raise ValueError("validation: a validation share is for single-label behaviours")
         if self.patience < 1:
             raise ValueError(f"patience: must be >= 1, got {self.patience}")
+        if self.steps != "auto" and self.steps < 1:
+            raise ValueError(f"steps: must be >= 1 or auto, got {self.steps}")
+        if self.minutes is not None and self.minutes <= 0:
+            raise ValueError(f"minutes: must be positive, got {self.minutes}")
         if self.classifier == "gbm":
             if self.multilabel:
                 raise ValueError("multilabel: is for classifier: conv1d only")
@@ -230,10 +307,35 @@ def _trainer(cfg: ClassifyConfig):
     from classifiers.conv1d import train_conv1d
 
     conv = cfg.conv1d_params()
+    share = None if cfg.minutes is None else cfg.minutes / len(cfg.seeds)
 
     def fit_conv1d(x, y, c, seed, device, validation):
+        # The frames train_conv1d trains on: every frame (multi-label) or the labelled ones.
+        n = sum(len(t) if cfg.multilabel else int((t >= 0).sum()) for t in y)
+        spe = conv.steps_per_epoch(n)
+        steps = cfg.total_steps(spe, device)
+        if cfg.steps == "auto" and steps < cfg.epochs * spe:
+            logger.info(
+                "classify seed %d: steps auto on %s: %d steps, not the %d of %d epochs x %d "
+                "(set steps for more)",
+                seed,
+                device,
+                steps,
+                cfg.epochs * spe,
+                cfg.epochs,
+                spe,
+            )
         return train_conv1d(
-            x, y, c, conv, seed=seed, device=device, validation=validation, patience=cfg.patience
+            x,
+            y,
+            c,
+            conv,
+            seed=seed,
+            device=device,
+            validation=validation,
+            patience=cfg.patience,
+            steps=steps,
+            minutes=share,
         )
 
     return fit_conv1d, conv.window
@@ -255,9 +357,9 @@ def run(ctx) -> None:
     from pipeline.store import atomic_path
 
     cfg = ctx.config
-    fit, guard = _trainer(cfg)
     if not cfg.seeds:
         raise BkindError(f"{ctx.project.path}: stages.classify.seeds: give at least one seed")
+    fit, guard = _trainer(cfg)
     for v in ctx.project.split("train"):
         if v.labels is None:
             logger.warning("train video %s has no labels; it is not used for training", v.id)
@@ -320,7 +422,8 @@ def run(ctx) -> None:
 
     from classifiers.validation import choose_thresholds, split_validation
 
-    history, models, thresholds = [], {}, []
+    history, models, thresholds, runs = [], {}, [], {}
+    started = time.perf_counter()
     other = behaviours.index(OTHER) if OTHER in behaviours else None
     for seed in cfg.seeds:
         fit_y, val = train_y, None
@@ -331,6 +434,8 @@ def run(ctx) -> None:
                 raise BkindError(f"{ctx.project.path}: stages.classify.validation: {exc}") from exc
         clf = fit(train_x, fit_y, len(behaviours), int(seed), ctx.device, val)
         history.extend(clf.history)
+        if cfg.classifier == "conv1d":
+            runs[int(seed)] = clf.info
         models[int(seed)] = clf.state()
         if val is not None:
             # Thresholds are chosen on the held-out frames' predictions (the train videos
@@ -351,7 +456,7 @@ def run(ctx) -> None:
                 {b: round(float(cut[c]), 3) for c, b in enumerate(behaviours) if c != other},
             )
 
-    ctx.write_table("history", pd.DataFrame(history))
+    ctx.write_table("history", pd.DataFrame(history, columns=HISTORY_SCHEMA.names))
     # Always written (empty without a validation share), so no earlier run's thresholds linger.
     ctx.write_table(
         "thresholds",
@@ -382,5 +487,31 @@ def run(ctx) -> None:
             "validation": cfg.validation,
             "epochs_kept": {int(h["seed"]): int(h["epoch"]) for h in history if h["best"]},
             "seconds_per_epoch": float(np.mean(epoch_s)),
+            "wall_seconds": round(time.perf_counter() - started, 2),
         }
     )
+    if runs:
+        ctx.info.update(_budget_info(cfg, runs))
+        if ctx.info["stopped_by"] == "minutes":
+            logger.info(
+                "classify: stopped by the %g-minute limit (%.3g minutes for each of %d seeds): "
+                "steps run %s of %s; a larger minutes, or none, trains further",
+                cfg.minutes,
+                cfg.minutes / len(cfg.seeds),
+                len(cfg.seeds),
+                ctx.info["steps"],
+                ctx.info["total_steps"],
+            )
+
+
+def _budget_info(cfg: ClassifyConfig, runs: dict[int, dict]) -> dict:
+    """The manifest's record of conv1d's budget: asked for, resolved and run, per seed."""
+    reasons = {seed: r["stopped_by"] for seed, r in runs.items()}
+    return {
+        "budget": {"steps": cfg.steps, "minutes": cfg.minutes},
+        "total_steps": {seed: r["total_steps"] for seed, r in runs.items()},
+        "steps": {seed: r["steps"] for seed, r in runs.items()},
+        "epochs_stopped": {seed: r["epoch"] for seed, r in runs.items()},
+        "stopped_by": next(s for s in STOP_ORDER if s in reasons.values()),
+        "stopped_by_seed": reasons,
+    }

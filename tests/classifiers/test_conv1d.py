@@ -132,3 +132,68 @@ def test_bad_inputs():
         train_conv1d([np.zeros((3, 2))], [np.array([0, 1, 2])], 2, SMALL)
     with pytest.raises(ValueError, match="no labelled"):
         train_conv1d([np.zeros((3, 2))], [np.array([-1, -1, -1])], 2, SMALL)
+
+
+def _budget_args(epochs=2):
+    train, (x_test, _) = _data(seed=5)
+    params = Conv1DParams(**{**SMALL.__dict__, "epochs": epochs})
+    return ([x for x, _ in train], [y for _, y in train], 3, params), x_test
+
+
+def test_a_step_budget_trains_exactly_that_many_steps():
+    args, x_test = _budget_args()
+    spe = args[3].steps_per_epoch(3000)
+    assert spe == 47  # 46 batches of 64 and one of 56
+    short = train_conv1d(*args, seed=7, steps=3)
+    assert [(h["epoch"], h["steps"], h["best"]) for h in short.history] == [(0, 3, True)]
+    info = {k: v for k, v in short.info.items() if k != "wall_seconds"}
+    assert info == {
+        "total_steps": 3,
+        "steps": 3,
+        "epoch": 0,
+        "kept_epoch": 0,
+        "stopped_by": "steps",
+    }
+    again = train_conv1d(*args, seed=7, steps=3)  # seeded: the same weights
+    np.testing.assert_array_equal(
+        short.predict_proba([x_test])[0], again.predict_proba([x_test])[0]
+    )
+    # A budget past the epochs' end: one more, short epoch with its own history row.
+    longer = train_conv1d(*args, seed=7, steps=2 * spe + 3)
+    assert [(h["epoch"], h["steps"]) for h in longer.history] == [
+        (0, spe),
+        (1, 2 * spe),
+        (2, 2 * spe + 3),
+    ]
+    assert longer.info["stopped_by"] == "steps"
+
+
+def test_a_budget_of_the_whole_schedule_trains_what_the_epochs_do():
+    args, x_test = _budget_args()
+    plain = train_conv1d(*args, seed=7)
+    whole = train_conv1d(*args, seed=7, steps=2 * 47)
+    assert plain.info["stopped_by"] == whole.info["stopped_by"] == "schedule"
+    assert [h["steps"] for h in plain.history] == [47, 94]
+    np.testing.assert_array_equal(
+        plain.predict_proba([x_test])[0], whole.predict_proba([x_test])[0]
+    )
+
+
+def test_a_minutes_limit_stops_after_the_step_past_it(caplog):
+    args, _ = _budget_args()
+    with caplog.at_level("INFO", logger="classifiers.conv1d"):
+        clf = train_conv1d(*args, seed=7, minutes=1e-9)  # any step takes longer
+    assert [(h["epoch"], h["steps"]) for h in clf.history] == [(0, 1)]
+    assert clf.info["stopped_by"] == "minutes" and clf.info["total_steps"] == 2 * 47
+    assert "out of time" in caplog.text and "step 1 of 94" in caplog.text
+
+
+def test_early_stopping_applies_inside_the_budget():
+    from classifiers.validation import split_validation
+
+    args, _ = _budget_args(epochs=30)
+    fit_y, val = split_validation(args[1], 0.25, SMALL.window, 7)
+    clf = train_conv1d(args[0], fit_y, 3, args[3], seed=7, validation=val, patience=1)
+    assert clf.info["stopped_by"] == "early_stop"
+    assert clf.info["epoch"] == clf.info["kept_epoch"] + 1 < 29
+    assert clf.info["steps"] == clf.history[-1]["steps"] < clf.info["total_steps"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -157,7 +158,18 @@ def test_classify_stage_writes_contract_tables(tmp_path):
         tables[vid] = df
     hist = pq.read_table(out / "history.parquet").to_pandas()
     assert len(hist) == 2 * 4
-    assert set(hist.columns) == {"seed", "epoch", "loss", "val_loss", "best", "seconds"}
+    assert hist.columns.tolist() == [
+        "seed",
+        "epoch",
+        "steps",
+        "loss",
+        "val_loss",
+        "best",
+        "seconds",
+    ]
+    # 2400 train frames in batches of 64: 38 steps an epoch, 4 epochs (the CPU's auto budget
+    # keeps a schedule this short whole).
+    assert hist.groupby("seed").steps.apply(list).tolist() == [[38, 76, 114, 152]] * 2
     assert hist["val_loss"].isna().all() and hist.groupby("seed").best.sum().tolist() == [1, 1]
     assert len(pd.read_parquet(out / "thresholds.parquet")) == 0  # no validation share
     assert (hist.groupby("seed").loss.last() < hist.groupby("seed").loss.first()).all()
@@ -274,6 +286,9 @@ def test_class_weights_change_the_loss_on_an_imbalanced_set():
         ({"classifier": "gbm", "gbm_windows": [0]}, r"stages\.classify: windows must be"),
         ({"class_weight": "sometimes"}, r"stages\.classify\.class_weight"),
         ({"window": 2, "channels": [8, 8, 8]}, r"stages\.classify: a window of 5 steps"),
+        ({"steps": 0}, r"stages\.classify: steps: must be >= 1 or auto, got 0"),
+        ({"minutes": 0}, r"stages\.classify: minutes: must be positive, got 0"),
+        ({"steps": "all"}, r"stages\.classify\.steps"),
     ],
 )
 def test_classifier_settings_are_checked_when_the_project_loads(tmp_path, settings, message):
@@ -303,3 +318,58 @@ def test_a_validation_share_stops_early_and_chooses_thresholds(tmp_path):
     assert chosen.threshold.between(0, 1).all() and (chosen.validation_f1 > 0.5).all(), th
     blob = torch.load(out / "models.pt", weights_only=True)
     assert len(blob["models"][1]["thresholds"]) == 3
+
+
+def _classify_info(tmp_path) -> tuple[pd.DataFrame, dict]:
+    out = tmp_path / "work" / "classify"
+    manifest = json.loads((out / "manifest.json").read_text())
+    return pd.read_parquet(out / "history.parquet"), manifest["info"]
+
+
+def test_a_number_of_steps_trains_exactly_that_many(tmp_path):
+    path = write_toy_project(tmp_path, n=300, classify={**SMALL, "steps": 3})
+    run_stages(path, [TOY_FEATURES, CLASSIFY])
+    hist, info = _classify_info(tmp_path)
+    # 600 train frames in batches of 64: 10 steps an epoch; 3 steps end in the first.
+    assert hist[["seed", "epoch", "steps", "best"]].values.tolist() == [
+        [1, 0, 3, True],
+        [2, 0, 3, True],
+    ]
+    assert info["budget"] == {"steps": 3, "minutes": None}
+    assert info["total_steps"] == info["steps"] == {"1": 3, "2": 3}
+    assert info["epochs_stopped"] == info["epochs_kept"] == {"1": 0, "2": 0}
+    assert info["stopped_by"] == "steps" and info["stopped_by_seed"] == {"1": "steps", "2": "steps"}
+    assert info["wall_seconds"] > 0
+
+
+def test_auto_steps_on_a_cpu_are_capped(tmp_path, monkeypatch, caplog):
+    import stages.classify
+
+    monkeypatch.setattr(stages.classify, "CPU_CLASSIFY_STEPS", 15)
+    path = write_toy_project(tmp_path, n=300, classify=SMALL)
+    with caplog.at_level("INFO", logger="stages.classify"):
+        run_stages(path, [TOY_FEATURES, CLASSIFY])
+    hist, info = _classify_info(tmp_path)
+    assert hist[hist.seed == 1][["epoch", "steps"]].values.tolist() == [[0, 10], [1, 15]]
+    assert info["budget"] == {"steps": "auto", "minutes": None}
+    assert info["total_steps"] == info["steps"] == {"1": 15, "2": 15}
+    assert info["epochs_stopped"] == {"1": 1, "2": 1} and info["stopped_by"] == "steps"
+    assert "steps auto on cpu: 15 steps, not the 40 of 4 epochs x 10" in caplog.text
+
+    cfg = stages.classify.ClassifyConfig()
+    assert cfg.total_steps(10, "cpu") == 15 and cfg.total_steps(10, "cuda") == 150
+    assert cfg.total_steps(1, "cpu") == 15  # a schedule shorter than the cap is kept whole
+    assert stages.classify.ClassifyConfig(steps=500).total_steps(10, "cpu") == 500
+
+
+def test_a_minutes_limit_stops_every_seed_and_says_so(tmp_path, caplog):
+    path = write_toy_project(tmp_path, n=300, classify={**SMALL, "minutes": 1e-9})
+    with caplog.at_level("INFO"):
+        run_stages(path, [TOY_FEATURES, CLASSIFY])
+    hist, info = _classify_info(tmp_path)
+    assert hist.steps.tolist() == [1, 1]  # each seed's share is spent after its first step
+    assert info["budget"] == {"steps": "auto", "minutes": 1e-9}
+    assert info["steps"] == {"1": 1, "2": 1} and info["total_steps"] == {"1": 40, "2": 40}
+    assert info["stopped_by"] == "minutes"
+    assert caplog.text.count("out of time") == 2
+    assert "classify: stopped by the 1e-09-minute limit" in caplog.text
