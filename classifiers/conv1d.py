@@ -11,7 +11,9 @@ of frame ``t``:
     Flatten, Linear -> C logits (softmax for multi-class, sigmoid for multi-label)
 
 trained with Adam (lr 1e-3), batch 128, 15 epochs, cross-entropy (binary cross-entropy per
-behaviour when multi-label).
+behaviour when multi-label). :func:`train_conv1d` can also train a number of optimiser steps
+instead (the ``classify`` stage's budget, ``stages.classify.steps``) or stop at a wall-time
+limit, under a progress bar over the steps.
 
 Data handling:
 

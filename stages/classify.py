@@ -360,6 +360,8 @@ def run(ctx) -> None:
     if not cfg.seeds:
         raise BkindError(f"{ctx.project.path}: stages.classify.seeds: give at least one seed")
     fit, guard = _trainer(cfg)
+    if cfg.classifier == "gbm" and (cfg.steps != "auto" or cfg.minutes is not None):
+        logger.warning("classify: steps and minutes are conv1d's budget; gbm trains gbm_iterations")
     for v in ctx.project.split("train"):
         if v.labels is None:
             logger.warning("train video %s has no labels; it is not used for training", v.id)

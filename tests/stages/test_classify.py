@@ -262,6 +262,16 @@ def test_gbm_classifier_through_the_stage(tmp_path):
     np.testing.assert_allclose(clf.predict_proba([x])[0], by_seed[1], atol=1e-6)
 
 
+def test_gbm_says_that_the_step_budget_is_not_its_own(tmp_path, caplog):
+    path = write_toy_project(tmp_path, n=300, classify={**GBM, "seeds": [1], "steps": 5})
+    with caplog.at_level("WARNING", logger="stages.classify"):
+        run_stages(path, [TOY_FEATURES, CLASSIFY])
+    assert "gbm trains gbm_iterations" in caplog.text
+    hist, info = _classify_info(tmp_path)
+    assert hist.steps.tolist() == hist.epoch.tolist() == [30]  # its boosting iterations
+    assert "budget" not in info and info["wall_seconds"] > 0
+
+
 def test_class_weights_change_the_loss_on_an_imbalanced_set():
     from classifiers.conv1d import Conv1DParams, loss_function
 
