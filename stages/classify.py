@@ -85,8 +85,8 @@ frames of six videos) took 1.7-2.2 s of wall time (1.1 s of CPU time; with
 higher: it is the smallest round number that keeps every schedule the project measured or
 tests whole, so their figures stand: the demo's conv1d project (1800 train frames, batch 128:
 15 steps an epoch x 8 epochs = 120 steps per seed) and the longest test schedule (300 steps:
-12 epochs x 25). At the load above it is 35% of the six-video schedule, about 45 minutes for
-five seeds (15-20 with one torch thread). For fewer steps on a CPU, set ``steps``."""
+12 epochs x 25). At the load above it is 35% of the six-video schedule, 42-55 minutes for
+five seeds (16-22 with one torch thread). For fewer steps on a CPU, set ``steps``."""
 
 STOP_ORDER = ("minutes", "early_stop", "steps", "schedule")
 """What can stop a seed's training, the most telling first: the stage's ``stopped_by`` is the
