@@ -247,14 +247,20 @@ def main(argv: list[str] | None = None) -> int:
             points = shifted_points(points, index)
         from pipeline.video import probe
 
-        n = probe(video).n_frames if args.frames is None else min(args.frames, probe(video).n_frames)
+        n = (
+            probe(video).n_frames
+            if args.frames is None
+            else min(args.frames, probe(video).n_frames)
+        )
         truth = truth_array(points, n)
 
         out_dir = work / "ours" / case
         t = time.perf_counter()
         info = segment(video, out_dir, stop=n)
         ours_s = time.perf_counter() - t
-        ours = point_identity(ours_array(out_dir / f"{video.stem}.tracks.parquet", n, 2), truth, gate)
+        ours = point_identity(
+            ours_array(out_dir / f"{video.stem}.tracks.parquet", n, 2), truth, gate
+        )
         mask = score(info, points[points["frame"] < n])
 
         traj, idt_s = run_idtracker(args.idtracker, video, n, work / "idtracker", case)
