@@ -11,9 +11,11 @@ tracks (:func:`point_identity`); our masks also get the mask-based measure of
 idtracker.ai runs in a virtual environment of its own (``--idtracker``, its ``idtrackerai``
 command), headless: ``idtrackerai --load params.toml --track``. Its settings here:
 intensity thresholds (the flies are bright on a dark floor) without background subtraction,
-area thresholds, ``disable_contrastive = true`` (its contrastive step did not finish in 10 min
-on 300 frames on a 2-core CPU; the accumulation protocol of the identification network is
-used instead), trajectories as ``.npy``.
+area thresholds, ``disable_contrastive = true`` (an earlier, unrecorded try found its
+contrastive step unfinished after 10 min on 300 frames on a 2-core CPU; the accumulation
+protocol of the identification network is used instead), trajectories as ``.npy``. Each
+idtracker.ai run is killed after ``--timeout`` seconds (its row then reads "failed"); the
+idtracker.ai version is read from ``idtrackerai --version``.
 
 Usage::
 
@@ -80,9 +82,9 @@ class PointIdentity:
 def point_identity(pred: np.ndarray, truth: np.ndarray, gate: float) -> PointIdentity:
     """Point-based identity consistency of a tracker's positions against labelled points.
 
-    In every frame the track points are matched one to one to the labelled animals (least
-    total distance, pairs further apart than ``gate`` left unmatched; with two animals this is
-    each point going to the nearest animal). The identities are then mapped to the animals by
+    In every frame the track points are matched one to one to the labelled animals: the most
+    pairs within ``gate``, then the least total distance; pairs further apart than ``gate``
+    are left unmatched. The identities are then mapped to the animals by
     the one permutation that matches most (frame, animal) pairs over the whole video.
 
     Parameters
@@ -114,7 +116,10 @@ def point_identity(pred: np.ndarray, truth: np.ndarray, gate: float) -> PointIde
         if not len(a) or not len(k):
             continue
         d = np.linalg.norm(truth[f, a][:, None] - pred[f, k][None], axis=2)
-        for r, c in zip(*linear_sum_assignment(d), strict=True):
+        # Pairs beyond the gate cost more than any set of pairs within it, so the matching
+        # takes as many pairs within the gate as it can (then the least total distance).
+        cost = np.where(d <= gate, d, gate * (len(a) + len(k) + 1))
+        for r, c in zip(*linear_sum_assignment(cost), strict=True):
             if d[r, c] <= gate:
                 assign[f, a[r]] = k[c]
     labelled = ~np.isnan(truth).any(2)
@@ -172,16 +177,9 @@ def body_length(analysis_h5: Path) -> float:
     return float(np.nanmedian(np.linalg.norm(tracks[:, :, h] - tracks[:, :, a], axis=1)))
 
 
-def run_idtracker(exe: str, video: Path, frames: int, work: Path, name: str) -> tuple[Path, float]:
-    """Track the first ``frames`` frames of ``video`` with idtracker.ai; trajectories, seconds."""
-    work.mkdir(parents=True, exist_ok=True)
-    session = work / f"session_{name}"
-    if session.exists():
-        import shutil
-
-        shutil.rmtree(session)
-    params = work / f"{name}.toml"
-    params.write_text(
+def idtracker_params(video: Path, frames: int, work: Path, name: str) -> str:
+    """The ``params.toml`` text for tracking the first ``frames`` frames of ``video``."""
+    return (
         f'name = "{name}"\n'
         f'video_paths = ["{video}"]\n'
         "number_of_animals = 2\n"
@@ -196,19 +194,76 @@ def run_idtracker(exe: str, video: Path, frames: int, work: Path, name: str) -> 
         'device = "cpu"\n'
         "disable_contrastive = true\n"
     )
+
+
+def idtracker_version(exe: str) -> str:
+    """``idtrackerai --version`` (its last word), or ``"?"`` where that fails."""
+    env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
+    try:
+        out = subprocess.run(
+            [exe, "--version"], capture_output=True, text=True, env=env, timeout=120
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return "?"
+    words = (out.stdout + out.stderr).split()
+    return words[-1] if words else "?"
+
+
+@dataclass
+class IdtrackerRun:
+    """One idtracker.ai run: trajectories file (None where it wrote none), seconds, outcome."""
+
+    trajectories: Path | None
+    seconds: float
+    returncode: int | None  # None: killed at the timeout
+    log: Path
+
+
+def run_idtracker(
+    exe: str, video: Path, frames: int, work: Path, name: str, timeout: float
+) -> IdtrackerRun:
+    """Track the first ``frames`` frames of ``video`` with idtracker.ai, killed after ``timeout`` s."""
+    work.mkdir(parents=True, exist_ok=True)
+    session = work / f"session_{name}"
+    if session.exists():
+        import shutil
+
+        shutil.rmtree(session)
+    params = work / f"{name}.toml"
+    params.write_text(idtracker_params(video, frames, work, name))
     env = dict(os.environ, IDTRACKERAI_DISABLE_ANALYTICS="1", QT_QPA_PLATFORM="offscreen")
     log = work / f"{name}.log"
     t = time.perf_counter()
     with log.open("w") as fh:
-        # idtracker.ai 6.0.14 exits 1 after "Success"; the trajectories file is the check.
-        subprocess.run(
-            [exe, "--load", str(params), "--track"], cwd=work, env=env, stdout=fh, stderr=fh
+        # In its own process group, so that a timeout also ends its worker processes.
+        proc = subprocess.Popen(
+            [exe, "--load", str(params), "--track"],
+            cwd=work,
+            env=env,
+            stdout=fh,
+            stderr=fh,
+            start_new_session=True,
         )
+        try:
+            rc = proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            import signal
+
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            rc = None
     seconds = time.perf_counter() - t
+    # The return code is kept but not trusted: the trajectories file is the check.
     out = session / "trajectories" / "trajectories.npy"
-    if not out.exists():
-        raise RuntimeError(f"idtracker.ai wrote no trajectories; see {log}")
-    return out, seconds
+    return IdtrackerRun(out if out.exists() else None, seconds, rc, log)
+
+
+def frames_of(trajectories: np.ndarray, n: int) -> np.ndarray:
+    """The first ``n`` frames of an (F, K, 2) array, NaN-padded where it has fewer."""
+    t = np.asarray(trajectories, float)[:n]
+    if len(t) < n:
+        t = np.concatenate([t, np.full((n - len(t), *t.shape[1:]), np.nan)])
+    return t
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -218,25 +273,32 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=None, help="first N frames of each case")
     ap.add_argument("--hold", type=int, default=1500)
     ap.add_argument("--idtracker", default="/work/idt-venv/bin/idtrackerai")
+    ap.add_argument(
+        "--timeout", type=float, default=1800.0, help="seconds before an idtracker.ai run is killed"
+    )
     ap.add_argument("--work", default=str(ROOT / "runs" / "idtracker_compare"))
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "idtracker_compare.md"))
     args = ap.parse_args(argv)
 
     from benchmarks.segment_flies import VIDEOS, segment, thorax_analysis_h5
     from benchmarks.segment_resting import held_video, score, shifted_points
+    from pipeline.video import probe
 
-    data, work = Path(args.data), Path(args.work)
+    data, work = Path(args.data).resolve(), Path(args.work).resolve()
     src, truth_file = data / VIDEOS["fly_pair_3000"][0], data / VIDEOS["fly_pair_3000"][1]
     gate = 0.5 * body_length(truth_file)
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
     ).stdout.strip()
+    version = idtracker_version(args.idtracker)
+    idt_name = f"idtracker.ai {version}"
     lines = [
         "| case | frames | tool | wall s | frames/s | idtracker / ours (time) | "
         "point identity consistency | matched | every animal given | ID switches | "
-        "mask identity (ours) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "mask identity (ours) | load average at start |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    notes = []
     records = []
     for case in args.cases:
         points = thorax_analysis_h5(truth_file)
@@ -245,15 +307,11 @@ def main(argv: list[str] | None = None) -> int:
         else:
             video, index = held_video(src, work / f"fly_pair_3000_{case}.avi", case, args.hold)
             points = shifted_points(points, index)
-        from pipeline.video import probe
-
-        n = (
-            probe(video).n_frames
-            if args.frames is None
-            else min(args.frames, probe(video).n_frames)
-        )
+        total = probe(video).n_frames
+        n = total if args.frames is None else min(args.frames, total)
         truth = truth_array(points, n)
 
+        load_ours = os.getloadavg()[0]
         out_dir = work / "ours" / case
         t = time.perf_counter()
         info = segment(video, out_dir, stop=n)
@@ -263,19 +321,37 @@ def main(argv: list[str] | None = None) -> int:
         )
         mask = score(info, points[points["frame"] < n])
 
-        traj, idt_s = run_idtracker(args.idtracker, video, n, work / "idtracker", case)
-        d = np.load(traj, allow_pickle=True).item()
-        idt = point_identity(d["trajectories"][:n], truth, gate)
+        load_idt = os.getloadavg()[0]
+        run = run_idtracker(
+            args.idtracker, video, n, work / "idtracker", case, timeout=args.timeout
+        )
+        idt, accuracy = None, None
+        if run.trajectories is not None:
+            d = np.load(run.trajectories, allow_pickle=True).item()
+            idt = point_identity(frames_of(d["trajectories"], n), truth, gate)
+            accuracy = d.get("estimated_accuracy")
+        else:
+            why = (
+                f"killed after {args.timeout:.0f} s"
+                if run.returncode is None
+                else f"exited {run.returncode}"
+            )
+            notes.append(f"{case}: idtracker.ai wrote no trajectories ({why}); log {run.log}")
+            print(notes[-1], flush=True)
 
-        ratio = idt_s / ours_s
-        for tool, s, r, m in (
-            ("ours (segment)", ours_s, ours, f"{mask['identity']:.4f}"),
-            ("idtracker.ai 6.0.14", idt_s, idt, "-"),
+        ratio = f"{run.seconds / ours_s:.1f}x"
+        for tool, secs, r, m, load in (
+            ("ours (segment)", ours_s, ours, f"{mask['identity']:.4f}", load_ours),
+            (idt_name, run.seconds, idt, "-", load_idt),
         ):
+            figures = (
+                f"{r.consistency:.4f} | {r.matched:.4f} | {100 * r.all_given:.2f}% | {r.switches}"
+                if r is not None
+                else "failed | - | - | -"
+            )
             lines.append(
-                f"| {case} | {n} | {tool} | {s:.0f} | {n / s:.1f} | "
-                f"{ratio:.1f}x | {r.consistency:.4f} | {r.matched:.4f} | "
-                f"{100 * r.all_given:.2f}% | {r.switches} | {m} |"
+                f"| {case} | {n} | {tool} | {secs:.0f} | {n / secs:.1f} | {ratio} | "
+                f"{figures} | {m} | {load:.1f} |"
             )
             print(lines[-1], flush=True)
         records.append(
@@ -283,21 +359,37 @@ def main(argv: list[str] | None = None) -> int:
                 "case": case,
                 "frames": n,
                 "ours_s": ours_s,
-                "idtracker_s": idt_s,
+                "idtracker_s": run.seconds,
+                "idtracker_returncode": run.returncode,
+                "load_average_start": {"ours": load_ours, "idtracker": load_idt},
                 "ours": ours.__dict__,
-                "idtracker": idt.__dict__,
+                "idtracker": idt.__dict__ if idt is not None else None,
                 "mask_identity": mask["identity"],
-                "idtracker_estimated_accuracy": d.get("estimated_accuracy"),
+                "idtracker_estimated_accuracy": accuracy,
             }
         )
     load = os.getloadavg()
     header = (
         f"Commit {commit}, {datetime.now().astimezone():%Y-%m-%d %H:%M %Z}; {cpu_name()}, "
         f"{os.cpu_count()} CPU cores, shared (load average {load[0]:.1f} at the end); "
-        f"gate {gate:.1f} px (half the median SLEAP head-abdomen length).\n"
+        f"{idt_name}; gate {gate:.1f} px (half the median SLEAP head-abdomen length); "
+        f"idtracker.ai timeout {args.timeout:.0f} s.\n"
     )
-    text = "## Segment and idtracker.ai side by side\n\n" + header + "\n" + "\n".join(lines) + "\n"
+    params = idtracker_params(Path("<video>"), "<frames>", Path("<work>"), "<case>")
+    text = (
+        "## Segment and idtracker.ai side by side\n\n"
+        + header
+        + "\n"
+        + "\n".join(lines)
+        + "\n"
+        + "".join(f"\n{note}\n" for note in notes)
+        + "\nidtracker.ai settings (`params.toml`, run as `idtrackerai --load params.toml --track`):"
+        + "\n\n```toml\n"
+        + params
+        + "```\n"
+    )
     print(text)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)
     (work / "results.json").write_text(json.dumps(records, indent=1, default=str) + "\n")
     return 0

@@ -49,3 +49,29 @@ def test_missing_points_unlabelled_frames_and_the_gate(bench):
     assert r.matched == pytest.approx(16 / 18)
     assert r.all_given == pytest.approx(0.9)
     assert r.switches == 0
+
+
+def test_the_frame_matching_takes_the_most_pairs_within_the_gate(bench):
+    # Least total distance alone would pair animal 0 with point 0 (0 px) and leave animal 1
+    # 56.6 px from point 1, past the gate (45): one match. Two matches within the gate exist
+    # (40 px each), as CLEAR-MOT style matching takes them.
+    gt = np.array([[[0.0, 0.0], [40.0, 0.0]]])
+    pred = np.array([[[0.0, 0.0], [0.0, 40.0]]])
+    r = bench.point_identity(pred, gt, gate=45.0)
+    assert r.matched == 1.0
+    assert r.mapping == {0: 1, 1: 0}
+
+
+def test_frames_of_pads_a_short_trajectory_with_nan(bench):
+    t = np.ones((3, 2, 2))
+    assert bench.frames_of(t, 2).shape == (2, 2, 2)
+    out = bench.frames_of(t, 5)
+    assert out.shape == (5, 2, 2) and np.isnan(out[3:]).all() and (out[:3] == 1).all()
+
+
+def test_the_params_toml_parses_and_names_the_interval(bench, tmp_path):
+    import tomllib
+
+    p = tomllib.loads(bench.idtracker_params(tmp_path / "v.mp4", 300, tmp_path, "case"))
+    assert p["tracking_intervals"] == [[0, 300]] and p["number_of_animals"] == 2
+    assert p["video_paths"] == [str(tmp_path / "v.mp4")]
