@@ -197,16 +197,19 @@ def idtracker_params(video: Path, frames: int, work: Path, name: str) -> str:
 
 
 def idtracker_version(exe: str) -> str:
-    """``idtrackerai --version`` (its last word), or ``"?"`` where that fails."""
-    env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
+    """The version ``idtrackerai --version`` prints (``idtracker.ai X.Y.Z``), or ``"?"``."""
+    import re
+
+    env = dict(os.environ, IDTRACKERAI_DISABLE_ANALYTICS="1", QT_QPA_PLATFORM="offscreen")
     try:
         out = subprocess.run(
             [exe, "--version"], capture_output=True, text=True, env=env, timeout=120
         )
     except (OSError, subprocess.TimeoutExpired):
         return "?"
-    words = (out.stdout + out.stderr).split()
-    return words[-1] if words else "?"
+    # Its log lines come first ("Welcome to idtracker.ai X.Y.Z", and others).
+    m = re.search(r"idtracker\.ai (\d+\.\d+\S*)", out.stdout + out.stderr)
+    return m.group(1) if m else "?"
 
 
 @dataclass
@@ -300,6 +303,34 @@ def main(argv: list[str] | None = None) -> int:
     ]
     notes = []
     records = []
+
+    def write_tables() -> None:
+        """The table and the records so far (after every case, so a cut-short run keeps its cases)."""
+        load = os.getloadavg()
+        header = (
+            f"Commit {commit}, {datetime.now().astimezone():%Y-%m-%d %H:%M %Z}; {cpu_name()}, "
+            f"{os.cpu_count()} CPU cores, shared (load average {load[0]:.1f} at the end); "
+            f"{idt_name}; gate {gate:.1f} px (half the median SLEAP head-abdomen length); "
+            f"idtracker.ai timeout {args.timeout:.0f} s.\n"
+        )
+        params = idtracker_params(Path("<video>"), "<frames>", Path("<work>"), "<case>")
+        text = (
+            "## Segment and idtracker.ai side by side\n\n"
+            + header
+            + "\n"
+            + "\n".join(lines)
+            + "\n"
+            + "".join(f"\n{note}\n" for note in notes)
+            + "\nidtracker.ai settings (`params.toml`, run as `idtrackerai --load params.toml --track`):"
+            + "\n\n```toml\n"
+            + params
+            + "```\n"
+        )
+        print(text)
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text)
+        (work / "results.json").write_text(json.dumps(records, indent=1, default=str) + "\n")
+
     for case in args.cases:
         points = thorax_analysis_h5(truth_file)
         if case == "fly_pair_3000":
@@ -368,30 +399,7 @@ def main(argv: list[str] | None = None) -> int:
                 "idtracker_estimated_accuracy": accuracy,
             }
         )
-    load = os.getloadavg()
-    header = (
-        f"Commit {commit}, {datetime.now().astimezone():%Y-%m-%d %H:%M %Z}; {cpu_name()}, "
-        f"{os.cpu_count()} CPU cores, shared (load average {load[0]:.1f} at the end); "
-        f"{idt_name}; gate {gate:.1f} px (half the median SLEAP head-abdomen length); "
-        f"idtracker.ai timeout {args.timeout:.0f} s.\n"
-    )
-    params = idtracker_params(Path("<video>"), "<frames>", Path("<work>"), "<case>")
-    text = (
-        "## Segment and idtracker.ai side by side\n\n"
-        + header
-        + "\n"
-        + "\n".join(lines)
-        + "\n"
-        + "".join(f"\n{note}\n" for note in notes)
-        + "\nidtracker.ai settings (`params.toml`, run as `idtrackerai --load params.toml --track`):"
-        + "\n\n```toml\n"
-        + params
-        + "```\n"
-    )
-    print(text)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(text)
-    (work / "results.json").write_text(json.dumps(records, indent=1, default=str) + "\n")
+        write_tables()
     return 0
 
 
