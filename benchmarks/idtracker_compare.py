@@ -333,10 +333,12 @@ def main(argv: list[str] | None = None) -> int:
 
     for case in args.cases:
         points = thorax_analysis_h5(truth_file)
+        label = case if case == "fly_pair_3000" else f"{case} (hold {args.hold})"
         if case == "fly_pair_3000":
             video = src
         else:
-            video, index = held_video(src, work / f"fly_pair_3000_{case}.avi", case, args.hold)
+            held = work / f"fly_pair_3000_{case}_hold{args.hold}.avi"  # cached per hold
+            video, index = held_video(src, held, case, args.hold)
             points = shifted_points(points, index)
         total = probe(video).n_frames
         n = total if args.frames is None else min(args.frames, total)
@@ -381,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
                 else "failed | - | - | -"
             )
             lines.append(
-                f"| {case} | {n} | {tool} | {secs:.0f} | {n / secs:.1f} | {ratio} | "
+                f"| {label} | {n} | {tool} | {secs:.0f} | {n / secs:.1f} | {ratio} | "
                 f"{figures} | {m} | {load:.1f} |"
             )
             print(lines[-1], flush=True)
