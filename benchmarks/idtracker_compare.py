@@ -372,10 +372,12 @@ def main(argv: list[str] | None = None) -> int:
             notes.append(f"{case}: idtracker.ai wrote no trajectories ({why}); log {run.log}")
             print(notes[-1], flush=True)
 
-        ratio = f"{run.seconds / ours_s:.1f}x"
-        for tool, secs, r, m, load in (
-            ("ours (segment)", ours_s, ours, f"{mask['identity']:.4f}", load_ours),
-            (idt_name, run.seconds, idt, "-", load_idt),
+        # A run killed at the timeout gives lower bounds: its time and ratio read ">...".
+        bound = ">" if run.returncode is None else ""
+        ratio = f"{bound}{run.seconds / ours_s:.1f}x"
+        for tool, secs, r, m, load, b in (
+            ("ours (segment)", ours_s, ours, f"{mask['identity']:.4f}", load_ours, ""),
+            (idt_name, run.seconds, idt, "-", load_idt, bound),
         ):
             figures = (
                 f"{r.consistency:.4f} | {r.matched:.4f} | {100 * r.all_given:.2f}% | {r.switches}"
@@ -383,7 +385,7 @@ def main(argv: list[str] | None = None) -> int:
                 else "failed | - | - | -"
             )
             lines.append(
-                f"| {label} | {n} | {tool} | {secs:.0f} | {n / secs:.1f} | {ratio} | "
+                f"| {label} | {n} | {tool} | {b}{secs:.0f} | {'<' if b else ''}{n / secs:.1f} | {ratio} | "
                 f"{figures} | {m} | {load:.1f} |"
             )
             print(lines[-1], flush=True)
