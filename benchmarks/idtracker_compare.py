@@ -196,14 +196,17 @@ def idtracker_params(video: Path, frames: int, work: Path, name: str) -> str:
     )
 
 
-def idtracker_version(exe: str) -> str:
-    """The version ``idtrackerai --version`` prints (``idtracker.ai X.Y.Z``), or ``"?"``."""
+def idtracker_version(exe: str, cwd: Path) -> str:
+    """The version ``idtrackerai --version`` prints (``idtracker.ai X.Y.Z``), or ``"?"``.
+
+    Run in ``cwd``: idtracker.ai writes its ``idtrackerai.log`` in the working folder.
+    """
     import re
 
     env = dict(os.environ, IDTRACKERAI_DISABLE_ANALYTICS="1", QT_QPA_PLATFORM="offscreen")
     try:
         out = subprocess.run(
-            [exe, "--version"], capture_output=True, text=True, env=env, timeout=120
+            [exe, "--version"], capture_output=True, text=True, env=env, timeout=120, cwd=cwd
         )
     except (OSError, subprocess.TimeoutExpired):
         return "?"
@@ -293,7 +296,8 @@ def main(argv: list[str] | None = None) -> int:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
     ).stdout.strip()
-    version = idtracker_version(args.idtracker)
+    work.mkdir(parents=True, exist_ok=True)
+    version = idtracker_version(args.idtracker, work)
     idt_name = f"idtracker.ai {version}"
     lines = [
         "| case | frames | tool | wall s | frames/s | idtracker / ours (time) | "
