@@ -255,9 +255,15 @@ def agent_crop(
     """
     affine = crop_affine(pose.cx, pose.cy, crop_angle(pose, align), crop_size, out_size)
     img = warp_image(frame, affine, out_size, reduced)
-    own = warp_labels((labels == agent).astype(np.uint8), affine, out_size)
+    if labels.dtype not in (np.uint8, np.uint16):
+        labels = labels.astype(np.uint16)  # agent slots: small non-negative numbers
+    # Nearest-neighbour warping picks one frame pixel per crop pixel, so it commutes with a
+    # per-pixel test: testing the warped crop gives the same masks as warping the tested
+    # frame, at the cost of the crop, not of the whole frame.
+    crop_labels = warp_labels(labels, affine, out_size)
+    own = (crop_labels == agent).astype(np.uint8)
     if isolate:
-        others = warp_labels(((labels > 0) & (labels != agent)).astype(np.uint8), affine, out_size)
+        others = ((crop_labels > 0) & (crop_labels != agent)).astype(np.uint8)
         # One pixel more: the blurred rim just outside a mask still shows the animal.
         hide = cv2.dilate(others, _KERNEL3).astype(bool) & ~own.astype(bool)
         if hide.any():
