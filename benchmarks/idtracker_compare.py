@@ -20,7 +20,7 @@ idtracker.ai version is read from ``idtrackerai --version``.
 Usage::
 
     nice -n 10 .venv/bin/python benchmarks/idtracker_compare.py --frames 1800 \\
-        --cases fly_pair_3000 still_start [--idtracker /work/idt-venv/bin/idtrackerai]
+        --cases fly_pair_3000 still_start [--idtracker ../idt-venv/bin/idtrackerai]
 
 Writes the table to ``benchmarks/results/idtracker_compare.md``; work files (held videos,
 idtracker.ai sessions, our masks) under ``runs/idtracker_compare/`` (git-ignored).
@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -278,13 +279,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", nargs="+", default=["fly_pair_3000", "still_start"])
     ap.add_argument("--frames", type=int, default=None, help="first N frames of each case")
     ap.add_argument("--hold", type=int, default=1500)
-    ap.add_argument("--idtracker", default="/work/idt-venv/bin/idtrackerai")
+    ap.add_argument(
+        "--idtracker",
+        default="idtrackerai",
+        help="idtracker.ai's command, from its own virtual environment "
+        "(e.g. ../idt-venv/bin/idtrackerai; default: idtrackerai on the PATH)",
+    )
     ap.add_argument(
         "--timeout", type=float, default=1800.0, help="seconds before an idtracker.ai run is killed"
     )
     ap.add_argument("--work", default=str(ROOT / "runs" / "idtracker_compare"))
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "idtracker_compare.md"))
     args = ap.parse_args(argv)
+    if shutil.which(args.idtracker) is None:
+        raise SystemExit(
+            f"--idtracker {args.idtracker}: no such command; install idtracker.ai in a virtual "
+            "environment of its own (pip install idtrackerai) and name its idtrackerai"
+        )
 
     from benchmarks.segment_flies import VIDEOS, segment, thorax_analysis_h5
     from benchmarks.segment_resting import held_video, score, shifted_points
@@ -373,7 +384,8 @@ def main(argv: list[str] | None = None) -> int:
                 if run.returncode is None
                 else f"exited {run.returncode}"
             )
-            notes.append(f"{case}: idtracker.ai wrote no trajectories ({why}); log {run.log}")
+            log = run.log.relative_to(ROOT) if run.log.is_relative_to(ROOT) else run.log
+            notes.append(f"{case}: idtracker.ai wrote no trajectories ({why}); log {log}")
             print(notes[-1], flush=True)
 
         # A run killed at the timeout gives lower bounds: its time and ratio read ">...".
