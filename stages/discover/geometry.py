@@ -121,16 +121,10 @@ def warp_image(
     the same as without the dict.
     """
     h, w = img.shape[:2]
-    s = affine.scale()
-    if s < 1 / 1.5:
-        nw, nh = max(1, round(w * s)), max(1, round(h * s))
-        small = None if reduced is None else reduced.get((nw, nh))
-        if small is None:
-            small = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
-            if reduced is not None:
-                reduced[(nw, nh)] = small
-        affine = resize_affine(w, h, nw, nh).inverse().then(affine)
-        img = small
+    key = _reduced_size(w, h, affine.scale())
+    if key is not None:
+        img = _area_reduced(img, key, {} if reduced is None else reduced)
+        affine = resize_affine(w, h, *key).inverse().then(affine)
     return cv2.warpAffine(
         img, affine.matrix, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
     )
@@ -147,11 +141,26 @@ def reduce_frame(img: np.ndarray, crop_size: float, out_size: int) -> dict:
     alone.
     """
     h, w = img.shape[:2]
-    s = out_size / crop_size
-    if s >= 1 / 1.5:
-        return {}
-    nw, nh = max(1, round(w * s)), max(1, round(h * s))
-    return {(nw, nh): cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)}
+    reduced: dict = {}
+    key = _reduced_size(w, h, out_size / crop_size)
+    if key is not None:
+        _area_reduced(img, key, reduced)
+    return reduced
+
+
+def _reduced_size(w: int, h: int, scale: float) -> tuple[int, int] | None:
+    """The size a (h, w) image is area-reduced to before a warp of this scale (``None``: the
+    warp shrinks it by at most 1.5x and reads it directly)."""
+    if scale >= 1 / 1.5:
+        return None
+    return max(1, round(w * scale)), max(1, round(h * scale))
+
+
+def _area_reduced(img: np.ndarray, size: tuple[int, int], reduced: dict) -> np.ndarray:
+    """``img`` area-averaged to ``size`` (w, h), made once per ``reduced`` dict."""
+    if size not in reduced:
+        reduced[size] = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+    return reduced[size]
 
 
 def warp_labels(labels: np.ndarray, affine: Affine, size: int) -> np.ndarray:
