@@ -129,3 +129,17 @@ def tiny_config(**kw) -> DiscoverConfig:
     )
     base.update(kw)
     return DiscoverConfig(**base)
+
+
+class Interrupted(Exception):
+    """Raised by :func:`interrupt_at` to cut a training run short, as a crash would."""
+
+
+def interrupt_at(stop_step: int, exc: type[BaseException] = Interrupted):
+    """An ``on_step`` callback for ``train`` that raises ``exc`` once step ``stop_step`` ends."""
+
+    def on_step(step: int, _values) -> None:
+        if step == stop_step:
+            raise exc
+
+    return on_step

@@ -17,7 +17,7 @@ from stages.discover import DiscoverConfig
 from stages.discover.checkpoint import load_checkpoint, resume_key
 from stages.discover.data import VideoSource, build_training_data
 from stages.discover.train import train
-from tests.stages.discover.conftest import tiny_config
+from tests.stages.discover.conftest import Interrupted, interrupt_at, tiny_config
 
 
 def _data(ellipse_video, cfg):
@@ -120,15 +120,8 @@ def test_resume_with_a_step_budget_ends_where_an_uninterrupted_run_ends(ellipse_
     data = _data(ellipse_video, cfg)
     full = train(data, cfg, tmp_path / "a", plots=False)
 
-    class Stop(Exception):
-        pass
-
-    def interrupt(step, _):
-        if step == 7:
-            raise Stop
-
-    with pytest.raises(Stop):
-        train(data, cfg, tmp_path / "b", on_step=interrupt, plots=False)
+    with pytest.raises(Interrupted):
+        train(data, cfg, tmp_path / "b", on_step=interrupt_at(7), plots=False)
     assert load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")["step"] == 6
     resumed = train(data, cfg, tmp_path / "b", plots=False)
     assert list(resumed.history["step"]) == list(range(1, 11))
@@ -150,12 +143,8 @@ def test_one_progress_bar_counts_the_steps_of_the_whole_run(ellipse_video, tmp_p
     cfg = tiny_config(steps=6, steps_per_epoch=2, checkpoint_every=1)
     data = _data(ellipse_video, cfg)
 
-    def interrupt(step, _):
-        if step == 4:
-            raise KeyboardInterrupt
-
     with pytest.raises(KeyboardInterrupt):
-        train(data, cfg, tmp_path, on_step=interrupt, plots=False)
+        train(data, cfg, tmp_path, on_step=interrupt_at(4, KeyboardInterrupt), plots=False)
     train(data, cfg, tmp_path, plots=False)
     assert [(b["total"], b["initial"]) for b in bars] == [(6, 0), (6, 4)]
 

@@ -45,7 +45,7 @@ from stages.discover.checkpoint import load_checkpoint
 from stages.discover.data import EpochSampler, VideoSource, build_training_data, epoch_order
 from stages.discover.ddp import GlobalBatchNorm2d, RankSampler, local_batch_size, sync_batchnorm
 from stages.discover.train import train
-from tests.stages.discover.conftest import FRAME_MODE, tiny_config
+from tests.stages.discover.conftest import FRAME_MODE, Interrupted, interrupt_at, tiny_config
 
 REPO = Path(__file__).resolve().parents[3]
 # Tolerances of assert_same_training (module doc): float32 summation order at step 1, and
@@ -372,16 +372,9 @@ def resume_worker(video: str, masks: str, out_dir: str, result: str) -> None:
     cfg = _ellipse_config()
     data = _ellipse_data(Path(video), Path(masks), cfg)
 
-    class Stop(Exception):
-        pass
-
-    def stop_at_4(step, _values):
-        if step == 4:
-            raise Stop
-
     try:
-        train(data, cfg, Path(out_dir), on_step=stop_at_4, plots=False)
-    except Stop:
+        train(data, cfg, Path(out_dir), on_step=interrupt_at(4), plots=False)
+    except Interrupted:
         pass
     # Every rank finds the checkpoint of step 4 and goes on from there.
     assert load_checkpoint(Path(out_dir) / "checkpoints" / "last.pt")["step"] == 4

@@ -10,7 +10,12 @@ from stages.discover.checkpoint import load_checkpoint, model_file
 from stages.discover.data import VideoSource, build_training_data
 from stages.discover.inference import load_model, predict
 from stages.discover.train import train
-from tests.stages.discover.conftest import render_ellipses, tiny_config
+from tests.stages.discover.conftest import (
+    Interrupted,
+    interrupt_at,
+    render_ellipses,
+    tiny_config,
+)
 
 
 def _data(ellipse_video, cfg):
@@ -89,15 +94,8 @@ def test_resume_after_interruption_ends_where_an_uninterrupted_run_ends(ellipse_
     data = _data(ellipse_video, cfg)
     full = train(data, cfg, tmp_path / "a", plots=False)
 
-    class Stop(Exception):
-        pass
-
-    def interrupt(step, _):
-        if step == 9:
-            raise Stop
-
-    with pytest.raises(Stop):
-        train(data, cfg, tmp_path / "b", on_step=interrupt, plots=False)
+    with pytest.raises(Interrupted):
+        train(data, cfg, tmp_path / "b", on_step=interrupt_at(9), plots=False)
     ck = load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")  # weights_only=True
     assert ck["step"] == 8
     resumed = train(data, cfg, tmp_path / "b", plots=False)
