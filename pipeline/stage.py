@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import importlib
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,7 +17,14 @@ from typing import Any
 import pyarrow as pa
 
 from pipeline.config import Project, ProjectError, VideoSpec, stage_config
-from pipeline.store import ArtifactError, TableSpec, TableWriter, read_table, write_table
+from pipeline.store import (
+    ArtifactError,
+    TableSpec,
+    TableWriter,
+    iter_tables,
+    read_table,
+    write_table,
+)
 
 log = logging.getLogger(__name__)
 
@@ -203,6 +210,22 @@ class StageContext:
         """Read an upstream Parquet artifact, checked against its declared schema."""
         a = self._upstream(stage).artifact(artifact)
         return read_table(self.upstream_path(stage, artifact, video_id), a.spec)
+
+    def iter_table(
+        self,
+        stage: str,
+        artifact: str = "",
+        video_id: str | None = None,
+        columns: list[str] | None = None,
+        batch_rows: int = 65_536,
+    ) -> Iterator[pa.Table]:
+        """:meth:`read_table` in batches of at most ``batch_rows`` rows, for long videos.
+
+        See :func:`pipeline.store.iter_tables`.
+        """
+        a = self._upstream(stage).artifact(artifact)
+        path = self.upstream_path(stage, artifact, video_id)
+        return iter_tables(path, a.spec, columns=columns, batch_rows=batch_rows)
 
     def read_frame(self, stage: str, artifact: str = "", video_id: str | None = None):
         """:meth:`read_table` as a pandas DataFrame."""

@@ -238,6 +238,45 @@ def read_table(path: str | Path, spec: TableSpec | None = None) -> pa.Table:
     return table
 
 
+def iter_tables(
+    path: str | Path,
+    spec: TableSpec | None = None,
+    columns: list[str] | None = None,
+    batch_rows: int = 65_536,
+) -> Iterator[pa.Table]:
+    """Read a Parquet artifact in batches of at most ``batch_rows`` rows (bounded memory).
+
+    The schema is checked once, from the file's metadata, before the first batch, with the
+    same errors as :func:`read_table`; ``columns`` reads only those columns (each must exist).
+    Batches keep the file's row order. The file is opened and checked when this is called,
+    so a missing or off-schema file fails here, not at the first batch.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ArtifactError(f"{path}: artifact does not exist")
+    try:
+        file = pq.ParquetFile(path)
+        schema = file.schema_arrow
+    except (pa.ArrowException, OSError) as exc:
+        raise ArtifactError(f"{path}: not a readable Parquet file ({exc})") from exc
+    if spec is not None:
+        check_schema(schema.empty_table(), spec, path)
+    for name in columns or ():
+        if name not in schema.names:
+            raise ArtifactError(f"{path}: missing column {name!r}")
+    return _batches(file, path, columns, batch_rows)
+
+
+def _batches(
+    file: pq.ParquetFile, path: Path, columns: list[str] | None, batch_rows: int
+) -> Iterator[pa.Table]:
+    try:
+        for batch in file.iter_batches(batch_size=batch_rows, columns=columns):
+            yield pa.Table.from_batches([batch])
+    except (pa.ArrowException, OSError) as exc:
+        raise ArtifactError(f"{path}: not a readable Parquet file ({exc})") from exc
+
+
 class TableWriter:
     """Write a Parquet artifact in row groups (bounded memory), committed atomically on close.
 

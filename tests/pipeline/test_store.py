@@ -10,6 +10,7 @@ from pipeline.store import (
     TableSpec,
     TableWriter,
     atomic_path,
+    iter_tables,
     read_table,
     write_table,
 )
@@ -89,6 +90,27 @@ def test_table_writer_streams_row_groups_and_is_atomic(tmp_path):
             w.write(table(2))
     assert pq.ParquetFile(path).metadata.num_row_groups == 3
     assert read_table(path, SPEC).num_rows == 6
+
+
+def test_iter_tables_reads_in_batches_and_checks_first(tmp_path):
+    path = write_table(
+        tmp_path / "x.parquet", table(10, speed=pa.array(range(10), pa.float32())), SPEC
+    )
+    parts = list(iter_tables(path, SPEC, batch_rows=4))
+    assert [t.num_rows for t in parts] == [4, 4, 2]
+    assert pa.concat_tables(parts).equals(read_table(path, SPEC))
+    (only,) = iter_tables(path, SPEC, columns=["frame"])
+    assert only.column_names == ["frame"]
+    # errors come when called, before any batch, and name the file and column
+    with pytest.raises(ArtifactError, match=r"x.parquet: missing column 'nope'"):
+        iter_tables(path, SPEC, columns=["nope"])
+    with pytest.raises(ArtifactError, match=r"x.parquet: unexpected column 'speed'"):
+        iter_tables(path, TableSpec(SPEC.schema))
+    with pytest.raises(ArtifactError, match="does not exist"):
+        iter_tables(tmp_path / "missing.parquet", SPEC)
+    path.write_bytes(b"garbage" * 10)
+    with pytest.raises(ArtifactError, match="not a readable Parquet file"):
+        iter_tables(path, SPEC)
 
 
 def test_hash_cache_fast_path_and_change(tmp_path):
