@@ -12,11 +12,12 @@ numbers.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from pipeline.errors import BkindError
@@ -91,19 +92,89 @@ def number_column(table: pa.Table, column: str, path: Path | str, what: str) -> 
     return col.to_numpy(zero_copy_only=False).astype(np.float64)
 
 
+class VideoRows:
+    """The rows of one video in a table read batch by batch (see :func:`rows_of_video`).
+
+    :meth:`rows` filters each batch; :meth:`finish` raises when the table had rows but none of
+    the video (a mislabelled entry, not "no labels").
+    """
+
+    def __init__(self, path: Path | str, what: str, video_id: str):
+        self.path, self.what, self.video_id = path, what, video_id
+        self.seen = self.kept = 0
+        self.ids: set[str] = set()
+
+    def rows(self, table: pa.Table) -> pa.Table:
+        """The rows of the video in one batch (all of them without a ``video_id`` column)."""
+        self.seen += table.num_rows
+        if "video_id" not in table.schema.names:
+            self.kept += table.num_rows
+            return table
+        # Arrow compute, not numpy: an hour of keypoints is millions of ids, as Python
+        # strings a few hundred megabytes.
+        ids = table.column("video_id").cast(pa.string())
+        keep = pc.fill_null(pc.equal(ids, self.video_id), False)
+        n = int(pc.sum(keep).as_py() or 0)
+        self.kept += n
+        if n == 0:
+            self.ids.update(str(i) for i in pc.unique(ids).to_pylist())
+        return table if n == table.num_rows else table.filter(keep)
+
+    def finish(self) -> None:
+        """An error if the table had rows and none was the video's."""
+        if self.seen and not self.kept:
+            raise InputError(
+                f"{self.path}: {self.what} has no rows for video {self.video_id!r} "
+                f"(file has {sorted(self.ids)[:5]})"
+            )
+
+
 def rows_of_video(table: pa.Table, path: Path | str, what: str, video_id: str) -> pa.Table:
     """The rows of ``video_id`` when the table has a ``video_id`` column (else all of them)."""
-    if "video_id" not in table.schema.names:
-        return table
-    ids = table.column("video_id").cast(pa.string()).to_numpy(zero_copy_only=False)
-    keep = ids == video_id
-    if len(ids) and not keep.any():
-        # A file with rows but none for this video is a mislabelled entry, not "no labels".
-        found = sorted({str(i) for i in ids})
-        raise InputError(
-            f"{path}: {what} has no rows for video {video_id!r} (file has {found[:5]})"
-        )
-    return table.filter(pa.array(keep))
+    videos = VideoRows(path, what, video_id)
+    table = videos.rows(table)
+    videos.finish()
+    return table
+
+
+def iter_input(
+    path: Path, what: str, columns: Sequence[str] | None = None, batch_rows: int = 262_144
+) -> Iterator[pa.Table]:
+    """:func:`read_input` in row batches, file order (an empty file: one empty batch).
+
+    The file is opened when this is called, so a missing or unreadable file fails here.
+    """
+    if not path.is_file():
+        raise InputError(f"{path}: {what} file does not exist")
+    try:
+        file = pq.ParquetFile(path)
+    except (pa.ArrowException, OSError) as exc:
+        raise InputError(f"{path}: {what} is not a readable Parquet file ({exc})") from exc
+    return _input_batches(file, path, what, list(columns) if columns else None, batch_rows)
+
+
+def _input_batches(
+    file: pq.ParquetFile, path: Path, what: str, columns: list[str] | None, batch_rows: int
+) -> Iterator[pa.Table]:
+    empty = True
+    try:
+        for batch in file.iter_batches(batch_size=batch_rows, columns=columns):
+            empty = False
+            yield pa.Table.from_batches([batch])
+    except (pa.ArrowException, OSError) as exc:
+        raise InputError(f"{path}: {what} is not a readable Parquet file ({exc})") from exc
+    if empty:
+        schema = file.schema_arrow
+        yield schema.empty_table().select(columns) if columns else schema.empty_table()
+
+
+def batches(table: pa.Table | Iterable[pa.Table], rows: int) -> Iterator[pa.Table]:
+    """A whole table in slices of ``rows`` rows (an empty table once), or the batches given."""
+    if not isinstance(table, pa.Table):
+        yield from table
+        return
+    for start in range(0, max(table.num_rows, 1), rows):
+        yield table.slice(start, rows)
 
 
 def check_frame_range(

@@ -34,6 +34,7 @@ from pipeline.input_tables import (
     InputError,
     check_frame_range,
     integer_column,
+    iter_input,
     read_input,
     require_columns,
     rows_of_video,
@@ -102,7 +103,7 @@ def check_video(video: VideoSpec, open_video: bool = False) -> list[str]:
     if video.labels is not None:
         warnings += check_labels(read_input(video.labels, "labels"), video.labels, video.id, info)
     if video.keypoints_gt is not None:
-        table = read_input(video.keypoints_gt, "keypoints_gt")
+        table = iter_input(video.keypoints_gt, "keypoints_gt")
         warnings += check_keypoints(table, video.keypoints_gt, video.id, info)
     if video.masks_gt is not None:
         warnings += check_masks(video.masks_gt, video.id, info)

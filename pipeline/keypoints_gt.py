@@ -17,22 +17,26 @@ point). Everything that reads or checks such a table goes through this module:
 from __future__ import annotations
 
 import logging
+import math
+from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from pipeline.errors import BkindError
 from pipeline.input_tables import (
     InputError,
+    VideoRows,
+    batches,
     check_frame_range,
     integer_column,
     number_column,
     require_columns,
-    rows_of_video,
 )
 from pipeline.store import TableSpec
 
@@ -99,37 +103,128 @@ def read_keypoints_gt(path: Path, video_id: str) -> pd.DataFrame:
     return df
 
 
-def _point_range(
-    x: np.ndarray,
-    y: np.ndarray,
-    frames: np.ndarray,
-    info: VideoInfo,
-    path: Path | str,
-    video_id: str,
+class _KeypointsCheck:
+    """What :func:`check_keypoints` accumulates over a table's row batches.
+
+    Kept per row: one int64 key of (frame, agent, keypoint), for the repeated-row check,
+    which needs the whole file (8 bytes a point: about 14 MB for an hour of two animals with
+    eight keypoints). Everything else is running counts, extremes and the frames past the
+    video's end, so the check's memory does not grow with the video otherwise.
+    """
+
+    def __init__(self, path: Path | str, video_id: str, info: VideoInfo):
+        self.path, self.video_id, self.info = path, video_id, info
+        self.codes: dict[str, dict[str, int]] = {"agent": {}, "keypoint": {}}
+        self.keys: list[np.ndarray] = []
+        self.rows = self.visible = 0
+        self.lo, self.hi = math.inf, -math.inf  # visible frames
+        self.beyond = np.zeros(0, np.int64)  # visible frames past the video's end
+        self.outside = 0  # visible points outside the frame
+        self.worst = (0.0, 0.0, 0.0, 0)  # (how far out, x, y, frame) of the farthest
+
+    def _code(self, table: pa.Table, column: str) -> np.ndarray:
+        """Codes of a column's values as text, the same value the same code in every batch."""
+        encoded = pc.dictionary_encode(table.column(column).cast(pa.string())).combine_chunks()
+        known = self.codes[column]
+        lut = np.array(
+            [known.setdefault(str(v), len(known)) for v in encoded.dictionary.to_pylist()],
+            np.int64,
+        )
+        return lut[encoded.indices.to_numpy(zero_copy_only=False)] if len(lut) else lut
+
+    def add(self, table: pa.Table) -> None:
+        """Check one batch of the video's rows."""
+        what = "keypoints_gt"
+        frames = integer_column(table, "frame", self.path, what)
+        x = number_column(table, "x", self.path, what)
+        y = number_column(table, "y", self.path, what)
+        # frame, agent, keypoint in one integer (up to 65,536 agents and keypoint names).
+        agent, keypoint = self._code(table, "agent"), self._code(table, "keypoint")
+        self.keys.append((frames << 32) | (agent << 16) | keypoint)
+        self.rows += len(frames)
+        seen = np.isfinite(x) & np.isfinite(y)
+        if "visible" in table.schema.names:
+            visible = pc.fill_null(table.column("visible").cast(pa.bool_()), False)
+            seen &= visible.to_numpy(zero_copy_only=False)
+        frames, x, y = frames[seen], x[seen], y[seen]
+        if not len(frames):
+            return
+        self.visible += len(frames)
+        self.lo, self.hi = min(self.lo, int(frames.min())), max(self.hi, int(frames.max()))
+        past = frames[frames >= self.info.n_frames] if self.info.n_frames > 0 else frames[:0]
+        self.beyond = np.union1d(self.beyond, past)
+        w, h = self.info.width, self.info.height
+        # Pixels outside the frame; up to one pixel is the slack of pixel-centre conventions.
+        px_x, px_y = np.maximum(-x, x - w), np.maximum(-y, y - h)
+        out = np.maximum(px_x / w, px_y / h) * (np.maximum(px_x, px_y) > 1)
+        self.outside += int((out > 0).sum())
+        i = int(np.argmax(out))
+        if out[i] > self.worst[0]:
+            self.worst = (float(out[i]), float(x[i]), float(y[i]), int(frames[i]))
+
+    def result(self) -> list[str]:
+        """Raise for a repeated row or points well outside; the warnings otherwise."""
+        self._check_repeats()
+        if self.rows and not self.visible:
+            log.warning(
+                "%s: keypoints_gt of video %r has no visible point", self.path, self.video_id
+            )
+        if not self.visible:
+            return []
+        # check_frame_range needs the extremes and the frames past the end, not every frame.
+        frames = np.concatenate([np.array([self.lo, self.hi], np.int64), self.beyond])
+        what = "keypoints_gt"
+        warnings = check_frame_range(frames, self.info.n_frames, self.path, what, self.video_id)
+        return warnings + self._point_range()
+
+    def _check_repeats(self) -> None:
+        key = np.concatenate(self.keys) if self.keys else np.zeros(0, np.int64)
+        self.keys = []
+        # A stable sort keeps equal keys in file order, so each repeat is the later row;
+        # cheaper than np.unique(return_index=True), which needs several copies of the keys.
+        order = np.argsort(key, kind="stable")
+        key.sort()
+        later = order[1:][key[1:] == key[:-1]]
+        if not len(later):
+            return
+        first = int(later.min())  # the first repeated row in file order
+        k = int(key[np.flatnonzero(order == first)[0]])
+        names = {c: {v: n for n, v in m.items()} for c, m in self.codes.items()}
+        raise InputError(
+            f"{self.path}: keypoints_gt of video {self.video_id!r} has {len(later)} "
+            f"repeated row(s), e.g. frame {k >> 32}, agent {names['agent'][(k >> 16) & 0xFFFF]}, "
+            f"keypoint {names['keypoint'][k & 0xFFFF]!r}"
+        )
+
+    def _point_range(self) -> list[str]:
+        """Warnings for visible points just outside the frame; an error for points far out."""
+        out, x, y, frame = self.worst
+        if not self.outside:
+            return []
+        msg = (
+            f"{self.path}: keypoints_gt of video {self.video_id!r}: {self.outside} visible "
+            f"point(s) lie outside the {self.info.width}x{self.info.height} frame (e.g. "
+            f"x={x:.1f}, y={y:.1f} at frame {frame})"
+        )
+        if out > POINT_MARGIN:
+            raise InputError(msg + " (coordinates of another video or resolution?)")
+        return [msg]
+
+
+CHECK_ROWS = 262_144
+"""Rows per batch of :func:`check_keypoints`."""
+
+
+def check_keypoints(
+    table: pa.Table | Iterable[pa.Table], path: Path | str, video_id: str, info: VideoInfo
 ) -> list[str]:
-    """Check visible points against the frame size; warnings for points just outside it."""
-    w, h = info.width, info.height
-    # Pixels outside the frame; up to one pixel is the slack of pixel-centre conventions.
-    px_x, px_y = np.maximum(-x, x - w), np.maximum(-y, y - h)
-    out = np.maximum(px_x / w, px_y / h) * (np.maximum(px_x, px_y) > 1)
-    if not (out > 0).any():
-        return []
-    worst = int(np.argmax(out))
-    msg = (
-        f"{path}: keypoints_gt of video {video_id!r}: {int((out > 0).sum())} visible point(s) "
-        f"lie outside the {w}x{h} frame (e.g. x={x[worst]:.1f}, y={y[worst]:.1f} at frame "
-        f"{int(frames[worst])})"
-    )
-    if out[worst] > POINT_MARGIN:
-        raise InputError(msg + " (coordinates of another video or resolution?)")
-    return [msg]
-
-
-def check_keypoints(table: pa.Table, path: Path | str, video_id: str, info: VideoInfo) -> list[str]:
     """Check a keypoints_gt table (frame, agent, keypoint, x, y, optional visible).
 
     Frames and coordinates are checked over the visible points (finite x and y, and
     ``visible`` where the column exists): a rectangular table may carry rows without a point.
+    ``table`` may be the whole table or its row batches in file order (a file read with
+    :func:`pipeline.input_tables.iter_input`); either is checked :data:`CHECK_ROWS` rows at
+    a time, so an hour of points does not need a frame of Python objects.
 
     Returns
     -------
@@ -143,30 +238,12 @@ def check_keypoints(table: pa.Table, path: Path | str, video_id: str, info: Vide
         keypoint), or frames or points well outside the video.
     """
     what = "keypoints_gt"
-    require_columns(table, path, what, POINT_COLUMNS)
-    table = rows_of_video(table, path, what, video_id)
-    frames = integer_column(table, "frame", path, what)
-    x = number_column(table, "x", path, what)
-    y = number_column(table, "y", path, what)
-    keys = pd.DataFrame(
-        {
-            "frame": frames,
-            "agent": table.column("agent").to_pandas().astype(str),
-            "keypoint": table.column("keypoint").to_pandas().astype(str),
-        }
-    )
-    dup = keys.duplicated()
-    if dup.any():
-        r = keys[dup].iloc[0]
-        raise InputError(
-            f"{path}: keypoints_gt of video {video_id!r} has {int(dup.sum())} repeated row(s), "
-            f"e.g. frame {r['frame']}, agent {r['agent']}, keypoint {r['keypoint']!r}"
-        )
-    seen = np.isfinite(x) & np.isfinite(y)
-    if "visible" in table.schema.names:
-        vis = table.column("visible").to_pandas().fillna(False).astype(bool).to_numpy()
-        seen &= vis
-    if frames.size and not seen.any():
-        log.warning("%s: keypoints_gt of video %r has no visible point", path, video_id)
-    warnings = check_frame_range(frames[seen], info.n_frames, path, what, video_id)
-    return warnings + _point_range(x[seen], y[seen], frames[seen], info, path, video_id)
+    check = _KeypointsCheck(path, video_id, info)
+    videos = VideoRows(path, what, video_id)
+    for part in batches(table, CHECK_ROWS):
+        require_columns(part, path, what, POINT_COLUMNS)
+        part = videos.rows(part)
+        if part.num_rows:
+            check.add(part)
+    videos.finish()
+    return check.result()

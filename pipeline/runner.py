@@ -131,6 +131,18 @@ def schema_hash(stage: Stage) -> str:
     return hash_text(canonical_json([MANIFEST_SCHEMA_VERSION, decl]))
 
 
+def _release_arrow_memory() -> None:
+    """Hand the memory Arrow's pool keeps after a unit back to the system.
+
+    The pool keeps freed buffers for reuse, so what one video's unit (or the input check of an
+    hour-long video) read would stay resident under every later one: benchmarks/long_video.py
+    measured 65 MB kept after the check of a one-hour video's side inputs.
+    """
+    import pyarrow as pa
+
+    pa.default_memory_pool().release_unused()
+
+
 class Runner:
     """Staleness checks and execution for one project and one list of stages.
 
@@ -549,6 +561,7 @@ class Runner:
 
         if self.check_inputs:
             check_inputs(self.project, self._restricted_videos(**kwargs))
+            _release_arrow_memory()
         if stage is not None:
             st = self.stages[stage] if stage in self.stages else None
             if st is not None:
@@ -569,6 +582,7 @@ class Runner:
                 continue  # the upstream re-run produced identical outputs
             log.info("%s%s: %s", st.name, f" [{vid}]" if vid else "", reason)
             manifest = self.run_unit(st, vid, forced=bool(kwargs.get("force")))
+            _release_arrow_memory()
             if manifest:
                 manifests.append(manifest)
         if not planned:
