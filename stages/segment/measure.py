@@ -196,20 +196,40 @@ class TrackRows:
 
     def _headings(self) -> np.ndarray:
         c = {k: np.frombuffer(v, v.typecode) for k, v in self._cols.items()}
-        frame, agent, cx, cy = c["frame"], c["agent"], c["cx"], c["cy"]
         angle, elongation = (np.frombuffer(a, np.float64) for a in self._axis)
         present = (c["flags"] & ABSENT) == 0
-        out = np.full(len(frame), np.nan, np.float32)
-        for a in np.unique(agent):
-            rows = np.flatnonzero(agent == a)
-            rows = rows[np.argsort(frame[rows], kind="stable")]
-            out[rows] = resolve_heading(
-                cx[rows],
-                cy[rows],
-                angle[rows],
-                present[rows],
-                frames=frame[rows],
-                lag=self.heading_lag,
-                elongation=elongation[rows],
-            )
-        return out
+        return headings(
+            c["frame"], c["agent"], c["cx"], c["cy"], angle, elongation, present, self.heading_lag
+        )
+
+
+def headings(
+    frame: np.ndarray,
+    agent: np.ndarray,
+    cx: np.ndarray,
+    cy: np.ndarray,
+    angle: np.ndarray,
+    elongation: np.ndarray,
+    present: np.ndarray,
+    lag: int,
+) -> np.ndarray:
+    """The ``heading`` column of tracks rows: each agent's whole track, in frame order.
+
+    ``angle`` and ``elongation`` are those of each row's head/tail axis (the body core's
+    ellipse where one was measured, else the mask's); see
+    :func:`stages.segment.heading.resolve_heading`.
+    """
+    out = np.full(len(frame), np.nan, np.float32)
+    for a in np.unique(agent):
+        rows = np.flatnonzero(agent == a)
+        rows = rows[np.argsort(frame[rows], kind="stable")]
+        out[rows] = resolve_heading(
+            cx[rows],
+            cy[rows],
+            angle[rows],
+            present[rows],
+            frames=frame[rows],
+            lag=lag,
+            elongation=elongation[rows],
+        )
+    return out

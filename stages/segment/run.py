@@ -30,13 +30,13 @@ from pipeline.progress import progress
 from pipeline.stage import StageContext
 from pipeline.store import atomic_write_bytes
 from pipeline.video import Clip, iter_frames, prefetch, probe
-from stages.segment import ABSENT, RELINKED, UNCERTAIN, SegmentConfig
+from stages.segment import ABSENT, RELINKED, TRACKS_SCHEMA, UNCERTAIN, SegmentConfig
 from stages.segment.background import BackgroundModel, SegmentError
 from stages.segment.detection import check_agent_count, fit_model, no_animal_error, segment_shape
 from stages.segment.framewise import segment_video_framewise
 from stages.segment.heading import heading_lag
 from stages.segment.importers.base import import_masks
-from stages.segment.measure import ABSENT_SHAPE, Shape, TrackRows
+from stages.segment.measure import ABSENT_SHAPE, headings
 from stages.segment.quality import ContactSheet, quality_table, untracked_area
 from stages.segment.tracking.relink import relink
 from stages.segment.tracking.tracker import Observation, Tracker
@@ -256,18 +256,20 @@ def segment_video(
         mapping, swaps, doubtful = _relink(tracked, n_agents, model, config)
         t_relink = time.perf_counter()
         _write_masks(masks_writer, spool, mapping, skip, keep)
-        rows = _track_rows(tracked, mapping, swaps, doubtful, video_id, video_info.fps, n_agents)
+        table = _tracks_table(tracked, mapping, swaps, doubtful, video_id, video_info.fps)
     finally:
         cv2.setNumThreads(cv_threads)
         spool.remove()
-    tracks = _in_range(rows.table(), skip, keep)
     n_frames = tracked.n_frames
     n_frames = n_frames - skip if keep is None else min(keep, n_frames - skip)
+    untracked = np.array(tracked.untracked[skip : skip + n_frames])
+    del tracked  # what the tracking pass kept (a few hundred bytes a frame) is in the table now
+    tracks = _in_range(table, skip, keep)
     flags = tracks.column("flags").to_numpy()
     t_end = time.perf_counter()
     return {
         "tracks": tracks,
-        "untracked": np.array(tracked.untracked[skip : skip + n_frames]),
+        "untracked": untracked,
         "sheet": sheet.png(mapping, model.height, model.width),
         "fps": video_info.fps,
         "frames": n_frames,
@@ -302,15 +304,17 @@ class _Tracked:
 
     def __init__(self, n_agents: int):
         self.n_agents = n_agents
-        self.shape = {k: array("q") for k in _SHAPE_INTS} | {k: array("d") for k in _SHAPE_FLOATS}
-        self.score, self.flags = array("d"), array("q")
+        # Int32 and float32 where only the tracks table (int32, float32) reads a value; float64
+        # where the relinker or the heading computes with it, so the outputs stay the same.
+        self.shape = {k: array("i") for k in _SHAPE_INTS} | {k: array("d") for k in _SHAPE_FLOATS}
+        self.score, self.flags = array("f"), array("i")
         self.present = array("b")
         # The body core's ellipse (angle, major, minor) where one was measured, else NaN.
         self.axis = (array("d"), array("d"), array("d"))
         self.has_axis = array("b")
         self.bright = array("d")  # the relinker's appearance cue, with area and length
-        self.groups = array("q")  # shared merged blob, else -1
-        self.detected = array("q")  # blobs per frame, vs the agent count
+        self.groups = array("i")  # shared merged blob, else -1
+        self.detected = array("i")  # blobs per frame, vs the agent count
         self.untracked = array("q")  # foreground where no agent is
 
     @property
@@ -360,16 +364,6 @@ class _Tracked:
         )
         cues[self.column(self.present) == 0] = math.nan
         return cues
-
-    def row(self, t: int, s: int) -> tuple[Shape, float, int, Shape | None]:
-        """The ``(shape, score, flags, core axis)`` of frame ``t``, provisional slot ``s``."""
-        i = t * self.n_agents + s
-        shape = Shape(*(self.shape[k][i] for k in (*_SHAPE_INTS, *_SHAPE_FLOATS)))
-        axis = None
-        if self.has_axis[i]:
-            angle, major, minor = (a[i] for a in self.axis)
-            axis = Shape(0, 0, 0, 0, 0, math.nan, math.nan, angle, major, minor)
-        return shape, self.score[i], self.flags[i], axis
 
 
 def _track(
@@ -465,37 +459,75 @@ def _write_masks(
                 writer.write(table)
 
 
-def _track_rows(
+def _tracks_table(
     tracked: _Tracked,
     mapping: np.ndarray,
     swaps: list[tuple[int, tuple[int, ...]]],
     doubtful: np.ndarray,
     video_id: str,
     fps: float,
-    n_agents: int,
-) -> TrackRows:
+) -> pa.Table:
     """The tracks of every frame (context frames included) in their final slots.
 
-    ``doubtful`` (F, N, provisional slots) adds the ``UNCERTAIN`` flag: the relinker's
-    episodes that no cue decided.
+    The rows :class:`~stages.segment.measure.TrackRows` would make (frame after frame, slot
+    after slot; an absent shape carries ``ABSENT`` and score 0; the head/tail axis is the body
+    core's where one was measured), built column by column from the tracking pass's arrays and
+    cast to the table's types at once, so an hour of video needs no per-row objects and no
+    second copy of every measurement. ``doubtful`` (F, N, provisional slots) adds the
+    ``UNCERTAIN`` flag: the relinker's episodes that no cue decided; a swap frame ``RELINKED``.
     """
-    swap_frames = {t for t, _ in swaps}
-    rows = TrackRows(video_id, heading_lag(fps))
-    for t in range(tracked.n_frames):
-        final = [None] * n_agents
-        for s in range(n_agents):
-            shape, score, flags, axis = tracked.row(t, s)
-            final[mapping[t, s]] = (
-                shape,
-                score,
-                flags | (UNCERTAIN if doubtful[t, s] else 0),
-                axis,
-            )
-        for slot, (shape, score, flags, axis) in enumerate(final, start=1):
-            if t in swap_frames:
-                flags |= RELINKED
-            rows.add(t, slot, shape, score, flags, axis)
-    return rows
+    n_frames, n_agents = mapping.shape
+    # source[t, f]: the provisional slot whose values go to final slot f in frame t.
+    source = np.empty_like(mapping)
+    np.put_along_axis(source, mapping, np.broadcast_to(np.arange(n_agents), mapping.shape), 1)
+
+    def final(values: array | np.ndarray) -> np.ndarray:
+        column = tracked.column(values) if isinstance(values, array) else values
+        return np.take_along_axis(column, source, axis=1).ravel()
+
+    frame = np.repeat(np.arange(n_frames, dtype=np.int64), n_agents)
+    agent = np.tile(np.arange(1, n_agents + 1, dtype=np.int64), n_frames)
+    area = final(tracked.shape["area"])
+    absent = area == 0
+    flags = final(tracked.flags).astype(np.int64)
+    flags |= np.where(final(doubtful), UNCERTAIN, 0)
+    if swaps:
+        flags.reshape(n_frames, n_agents)[sorted({t for t, _ in swaps})] |= RELINKED
+    flags[absent] |= ABSENT
+    # The head/tail axis: the body core's ellipse where one was measured and the agent is there.
+    core = final(tracked.has_axis).astype(bool) & ~absent
+    axis = {}
+    for name, values in zip(("angle", "major", "minor"), tracked.axis, strict=True):
+        axis[name] = np.where(core, final(values), final(tracked.shape[name]))
+    elongation = np.full(len(frame), math.inf)
+    np.divide(axis["major"], axis["minor"], out=elongation, where=axis["minor"] > 0)
+    heading = headings(
+        frame,
+        agent,
+        final(tracked.shape["cx"]),
+        final(tracked.shape["cy"]),
+        axis["angle"],
+        elongation,
+        (flags & ABSENT) == 0,
+        heading_lag(fps),
+    )
+    del axis, elongation
+    columns = {
+        "frame": frame,
+        "agent": agent,
+        "area": area,
+        **{k: final(tracked.shape[k]) for k in _SHAPE_INTS if k != "area"},
+        **{k: final(tracked.shape[k]) for k in _SHAPE_FLOATS},
+        "heading": heading,
+        "score": np.where(absent, 0.0, final(tracked.score)),
+        "flags": flags,
+    }
+    arrays = [pa.repeat(pa.scalar(video_id, pa.string()), len(frame))]
+    for f in TRACKS_SCHEMA:
+        if f.name != "video_id":
+            values = columns.pop(f.name)
+            arrays.append(pa.array(values.astype(f.type.to_pandas_dtype()), f.type))
+    return pa.Table.from_arrays(arrays, schema=TRACKS_SCHEMA)
 
 
 def _with_context(path, context: int):
