@@ -120,7 +120,13 @@ def mask_metrics(
         When frames differ between the two sides or label maps differ in size.
     """
     n_gt = n_agents if n_gt is None else n_gt
-    ious, gt_present, pred_present = [], [], []
+    # Per frame only the IoU matrix and which ids are present are kept (8 G P + G bytes a
+    # frame, in arrays that double as they fill: no Python object per frame); the mean IoU
+    # of each id needs its slot, known only after the whole video.
+    iou = np.zeros((0, n_gt, n_agents))
+    gpres = np.zeros((0, n_gt), bool)
+    frames, n_pred_dets, switches = 0, 0, 0
+    last: dict[int, int] = {}
     end = (None, None)
     for (fg, g), (fp, p) in itertools.zip_longest(
         _label_maps(gt), _label_maps(pred), fillvalue=end
@@ -132,18 +138,28 @@ def mask_metrics(
             )
         if fg != fp:
             raise ValueError(f"frames differ: ground truth frame {fg} against predicted frame {fp}")
-        ious.append(frame_iou(g, p, n_gt, n_agents))
-        gt_present.append(
+        if frames == len(iou):
+            iou = np.concatenate(
+                [iou, np.zeros_like(iou, shape=(max(frames, 64),) + iou.shape[1:])]
+            )
+            gpres = np.concatenate([gpres, np.zeros_like(gpres, shape=(max(frames, 64), n_gt))])
+        iou[frames] = frame_iou(g, p, n_gt, n_agents)
+        gpres[frames] = (
             np.bincount(g.ravel().clip(0, n_gt + 1), minlength=n_gt + 2)[1 : n_gt + 1] > 0
         )
-        pred_present.append(
-            np.bincount(p.ravel().clip(0, n_agents + 1), minlength=n_agents + 2)[1 : n_agents + 1]
-            > 0
+        n_pred_dets += int(
+            (
+                np.bincount(p.ravel().clip(0, n_agents + 1), minlength=n_agents + 2)[
+                    1 : n_agents + 1
+                ]
+                > 0
+            ).sum()
         )
-    if not ious:
+        switches += _frame_switches(iou[frames], iou_threshold, last)
+        frames += 1
+    if not frames:
         raise ValueError("no frames to compare")
-    iou = np.stack(ious)  # (F, G, P)
-    gpres, ppres = np.stack(gt_present), np.stack(pred_present)
+    iou, gpres = iou[:frames], gpres[:frames]  # (F, G, P), (F, G)
     # Global mapping: maximise summed IoU over the video.
     total = iou.sum(axis=0)
     rows, cols = linear_sum_assignment(-total)
@@ -165,7 +181,7 @@ def mask_metrics(
     idtp_matrix = match.sum(axis=0)
     r, c = linear_sum_assignment(-idtp_matrix)
     idtp = int(idtp_matrix[r, c].sum())
-    n_gt_dets, n_pred_dets = int(gpres.sum()), int(ppres.sum())
+    n_gt_dets = int(gpres.sum())
     idfn, idfp = n_gt_dets - idtp, n_pred_dets - idtp
     denom = 2 * idtp + idfp + idfn
     idf1 = 2 * idtp / denom if denom else 1.0
@@ -176,8 +192,8 @@ def mask_metrics(
         idtp=idtp,
         idfp=idfp,
         idfn=idfn,
-        id_switches=id_switches(iou, iou_threshold),
-        frames=len(iou),
+        id_switches=switches,
+        frames=frames,
         per_frame_iou=iou,
         present=n_present,
         found=found,
@@ -192,15 +208,19 @@ def id_switches(similarity: np.ndarray, threshold: float) -> int:
     match.
     """
     last: dict[int, int] = {}
+    return sum(_frame_switches(sim, threshold, last) for sim in similarity)
+
+
+def _frame_switches(sim: np.ndarray, threshold: float, last: dict[int, int]) -> int:
+    """The switches of one frame's (G, P) similarities; ``last`` (id -> slot) is updated."""
+    r, c = linear_sum_assignment(-sim)
     switches = 0
-    for sim in similarity:
-        r, c = linear_sum_assignment(-sim)
-        for g, p in zip(r, c, strict=True):
-            if sim[g, p] < threshold:
-                continue
-            if g in last and last[g] != p:
-                switches += 1
-            last[g] = p
+    for g, p in zip(r, c, strict=True):
+        if sim[g, p] < threshold:
+            continue
+        if g in last and last[g] != p:
+            switches += 1
+        last[g] = p
     return switches
 
 

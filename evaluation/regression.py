@@ -222,23 +222,54 @@ def match_gt_agents(
         When there are more GT agents than slots, when both or neither of ``tracks`` and
         ``masks`` are given, or when ``gt`` has no ``keypoint`` rows of that name.
     """
-    from scipy.optimize import linear_sum_assignment
-
     if (tracks is None) == (masks is None):
         raise ValueError(f"{source}: give either the tracks or the masks to match agents to")
-    pts = gt[np.isfinite(gt["x"]) & np.isfinite(gt["y"])]
-    if "visible" in pts:
-        pts = pts[pts["visible"].astype(bool)]
-    if keypoint is not None:
-        if not (gt["keypoint"].astype(str) == keypoint).any():
-            raise ValueError(f"{source}: no keypoint {keypoint!r} to match agents by")
-        pts = pts[pts["keypoint"].astype(str) == keypoint]
+    if keypoint is not None and not (gt["keypoint"].astype(str) == keypoint).any():
+        raise ValueError(f"{source}: no keypoint {keypoint!r} to match agents by")
     names = sorted({str(a) for a in gt["agent"]})
     if len(names) > len(agents):
         raise ValueError(
             f"{source}: {len(names)} ground-truth agents ({', '.join(names)}) but only "
             f"{len(agents)} mask slots"
         )
+    votes, frames = agent_votes(gt, tracks, names, agents, masks=masks, keypoint=keypoint)
+    return assign_agents(votes, names, agents, frames)
+
+
+def agent_votes(
+    gt: pd.DataFrame,
+    tracks: pd.DataFrame | None,
+    names: Sequence[str],
+    agents: Sequence[int],
+    *,
+    masks: str | Path | pa.Table | None = None,
+    keypoint: str | None = None,
+) -> tuple[np.ndarray, int]:
+    """The votes of :func:`match_gt_agents` from some frames, and how many frames voted.
+
+    Every frame votes on its own, so the votes (and frame counts) of the chunks of a video,
+    each with all the rows of its frames, add up to those of the whole video: this is how
+    the evaluate stage matches an hour-long video a chunk at a time.
+
+    Parameters
+    ----------
+    gt, tracks, agents, masks, keypoint
+        As in :func:`match_gt_agents`, for the same frames.
+    names
+        The video's GT agent names (as strings, sorted): the rows of the votes.
+
+    Returns
+    -------
+    votes : numpy.ndarray
+        ``(len(names), len(agents))`` vote counts.
+    frames : int
+        Frames of ``gt`` with a point to vote with.
+    """
+    pts = gt[np.isfinite(gt["x"]) & np.isfinite(gt["y"])]
+    if "visible" in pts:
+        pts = pts[pts["visible"].astype(bool)]
+    if keypoint is not None:
+        pts = pts[pts["keypoint"].astype(str) == keypoint]
     centre = (
         pts.assign(agent=pts["agent"].astype(str))
         .groupby(["frame", "agent"])[["x", "y"]]
@@ -246,14 +277,23 @@ def match_gt_agents(
         .unstack("agent")
     )
     if masks is None:
-        votes = _centroid_votes(centre, names, tracks, agents)
+        votes = _centroid_votes(centre, list(names), tracks, agents)
     else:
-        votes = _mask_votes(centre, names, masks, agents)
+        votes = _mask_votes(centre, list(names), masks, agents)
+    return votes, int(len(centre))
+
+
+def assign_agents(
+    votes: np.ndarray, names: Sequence[str], agents: Sequence[int], frames: int
+) -> AgentMatch:
+    """The GT agent -> slot assignment maximising the ``votes`` of :func:`agent_votes`."""
+    from scipy.optimize import linear_sum_assignment
+
     voted = votes.sum()
     rows, cols = linear_sum_assignment(-votes)
     slot_of = {names[r]: int(agents[c]) for r, c in zip(rows, cols, strict=True)}
     agreement = float(votes[rows, cols].sum() / voted) if voted else math.nan
-    return AgentMatch(slot_of, agreement, int(len(centre)))
+    return AgentMatch(slot_of, agreement, int(frames))
 
 
 def _centroid_votes(
@@ -424,7 +464,8 @@ class RegressionResult:
         Frames left out because some input was not finite.
     predictions
         ``(n_test_frames, 2 * n_points_per_frame)`` predicted normalised coordinates (NaN for
-        dropped frames).
+        dropped frames); ``None`` when the test frames were scored in chunks
+        (:class:`KeypointRegression`).
     """
 
     pct_mse: float
@@ -435,7 +476,7 @@ class RegressionResult:
     n_test: int
     dropped_train: int
     dropped_test: int
-    predictions: np.ndarray
+    predictions: np.ndarray | None
 
     def as_rows(self, name: str, split: str = "test") -> list[tuple]:
         """Rows ``(split, metric, behaviour, seed, value)`` for ``metrics.parquet``.
@@ -492,81 +533,165 @@ def keypoint_regression(
     Returns
     -------
     RegressionResult
+        With the test predictions (:class:`KeypointRegression` scores test frames a chunk at
+        a time instead, for long videos).
     """
-    x_train, y_train = np.asarray(x_train, float), np.asarray(y_train, float)
     x_test, y_test = np.asarray(x_test, float), np.asarray(y_test, float)
-    n_points = y_train.shape[1] // 2
-    if y_train.shape[1] != 2 * n_points or y_test.shape[1] != y_train.shape[1]:
-        raise ValueError(f"{name}: targets must have the same even number of columns")
-    if x_train.shape[1] != x_test.shape[1]:
-        raise ValueError(f"{name}: train and test inputs have different widths")
-    if len(x_train) != len(y_train) or len(x_test) != len(y_test):
-        raise ValueError(f"{name}: inputs and targets have different numbers of frames")
-    if len(parts) != n_points:
-        raise ValueError(f"{name}: {len(parts)} part names for {n_points} points")
+    reg = KeypointRegression(x_train, y_train, parts, name=name)
+    reg.check_test(x_test, y_test)
     size = _size_array(size_test, len(x_test), name)
+    return reg.result(predictions=reg.score(x_test, y_test, size))
 
-    ok_train = np.isfinite(x_train).all(axis=1)
-    ok_test = np.isfinite(x_test).all(axis=1)
-    dropped_train, dropped_test = int((~ok_train).sum()), int((~ok_test).sum())
-    if dropped_train or dropped_test:
-        logger.info(
-            "%s: %d train and %d test frames have missing inputs and are not used",
-            name,
-            dropped_train,
-            dropped_test,
-        )
-    valid_train = _point_valid(y_train) & ok_train[:, None]
-    pred = np.full_like(y_test, np.nan)
-    # Points missing in the same train frames share one multi-output fit.
-    patterns: dict[bytes, list[int]] = {}
-    for p in range(n_points):
-        patterns.setdefault(np.packbits(valid_train[:, p]).tobytes(), []).append(p)
-    unfitted = []
-    for points in patterns.values():
-        rows = valid_train[:, points[0]]
-        if not rows.any():
-            unfitted.extend(points)
-            continue
-        cols = np.ravel([[2 * p, 2 * p + 1] for p in points])
-        model = LinearRegression(fit_intercept=False).fit(x_train[rows], y_train[rows][:, cols])
+
+class KeypointRegression:
+    """The regression of :func:`keypoint_regression`, fitted on train frames, scored in chunks.
+
+    The fit needs all train frames at once (one least-squares solve per output pattern); the
+    score is a sum over test frames, so :meth:`score` takes the test frames a chunk at a time
+    and keeps only sums and counts: memory does not grow with the test videos. Scored in one
+    chunk, every figure is the bit-identical figure of :func:`keypoint_regression`; over
+    several chunks the per-chunk sums are added, which can change the last digit of a float
+    (a relative difference of about 1e-16).
+
+    Parameters
+    ----------
+    x_train, y_train, parts, name
+        As in :func:`keypoint_regression`.
+    """
+
+    def __init__(
+        self,
+        x_train: np.ndarray,
+        y_train: np.ndarray,
+        parts: Sequence[str],
+        *,
+        name: str = "inputs",
+    ):
+        x_train, y_train = np.asarray(x_train, float), np.asarray(y_train, float)
+        n_points = y_train.shape[1] // 2
+        if y_train.shape[1] != 2 * n_points:
+            raise ValueError(f"{name}: targets must have the same even number of columns")
+        if len(x_train) != len(y_train):
+            raise ValueError(f"{name}: inputs and targets have different numbers of frames")
+        if len(parts) != n_points:
+            raise ValueError(f"{name}: {len(parts)} part names for {n_points} points")
+        self.name = name
+        self.parts = list(parts)
+        self._width = x_train.shape[1]
+        self._targets = y_train.shape[1]
+        ok_train = np.isfinite(x_train).all(axis=1)
+        self.n_train = int(ok_train.sum())
+        self.dropped_train = int((~ok_train).sum())
+        valid_train = _point_valid(y_train) & ok_train[:, None]
+        # Points missing in the same train frames share one multi-output fit.
+        patterns: dict[bytes, list[int]] = {}
+        for p in range(n_points):
+            patterns.setdefault(np.packbits(valid_train[:, p]).tobytes(), []).append(p)
+        self._models: list[tuple[np.ndarray, LinearRegression]] = []
+        unfitted = []
+        for points in patterns.values():
+            rows = valid_train[:, points[0]]
+            if not rows.any():
+                unfitted.extend(points)
+                continue
+            cols = np.ravel([[2 * p, 2 * p + 1] for p in points])
+            model = LinearRegression(fit_intercept=False).fit(x_train[rows], y_train[rows][:, cols])
+            self._models.append((cols, model))
+        if unfitted:
+            warnings.warn(
+                f"{name}: no train frame has ground truth (and all inputs) for "
+                f"{sorted({parts[p] for p in unfitted})}; those points are not scored",
+                stacklevel=3,
+            )
+        part_arr = np.asarray(parts, dtype=object)
+        self._part_masks = {part: part_arr == part for part in dict.fromkeys(parts)}
+        # Running sums over the scored test chunks: squared error, pixel error, points; per
+        # part and (key None) over all points.
+        self._sums: dict[str | None, list] = {k: [0.0, 0.0, 0] for k in (None, *self._part_masks)}
+        self.n_test = 0
+        self.dropped_test = 0
+
+    def check_test(self, x_test: np.ndarray, y_test: np.ndarray) -> None:
+        """Raise ``ValueError`` when test inputs or targets do not fit the train ones."""
+        if y_test.shape[1] != self._targets:
+            raise ValueError(f"{self.name}: targets must have the same even number of columns")
+        if x_test.shape[1] != self._width:
+            raise ValueError(f"{self.name}: train and test inputs have different widths")
+        if len(x_test) != len(y_test):
+            raise ValueError(f"{self.name}: inputs and targets have different numbers of frames")
+
+    def score(self, x_test: np.ndarray, y_test: np.ndarray, size: np.ndarray) -> np.ndarray:
+        """Add one chunk of test frames to the score; its predictions.
+
+        Parameters
+        ----------
+        x_test, y_test
+            ``(n, F)`` inputs and ``(n, 2P)`` targets of the chunk, as in
+            :func:`keypoint_regression`.
+        size
+            ``(n, 2)`` width and height in pixels of each frame's video.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(n, 2P)`` predicted normalised coordinates (NaN for frames with missing inputs).
+        """
+        x_test, y_test = np.asarray(x_test, float), np.asarray(y_test, float)
+        self.check_test(x_test, y_test)
+        ok_test = np.isfinite(x_test).all(axis=1)
+        self.n_test += int(ok_test.sum())
+        self.dropped_test += int((~ok_test).sum())
+        pred = np.full_like(y_test, np.nan)
         if ok_test.any():
-            pred[np.ix_(ok_test, cols)] = model.predict(x_test[ok_test])
-    if unfitted:
-        warnings.warn(
-            f"{name}: no train frame has ground truth (and all inputs) for "
-            f"{sorted({parts[p] for p in unfitted})}; those points are not scored",
-            stacklevel=2,
+            for cols, model in self._models:
+                pred[np.ix_(ok_test, cols)] = model.predict(x_test[ok_test])
+        valid = _point_valid(y_test) & _point_valid(pred)
+        dx = pred[:, 0::2] - y_test[:, 0::2]
+        dy = pred[:, 1::2] - y_test[:, 1::2]
+        sq = np.where(valid, (dx**2 + dy**2) / 2.0, 0.0)
+        px = np.where(valid, np.hypot(dx * size[:, :1], dy * size[:, 1:]), 0.0)
+        for key, sums in self._sums.items():
+            mask = valid if key is None else valid & self._part_masks[key][None, :]
+            n = int(mask.sum())
+            if n:
+                sums[0] += float(sq[mask].sum())
+                sums[1] += float(px[mask].sum())
+                sums[2] += n
+        return pred
+
+    def result(self, predictions: np.ndarray | None = None) -> RegressionResult:
+        """The scores over every chunk given to :meth:`score` so far.
+
+        ``predictions``: stored in the result as they are (``None`` when not kept).
+        """
+        if self.dropped_train or self.dropped_test:
+            logger.info(
+                "%s: %d train and %d test frames have missing inputs and are not used",
+                self.name,
+                self.dropped_train,
+                self.dropped_test,
+            )
+
+        def scores(key: str | None) -> tuple[float, float, int]:
+            sq, px, n = self._sums[key]
+            if n == 0:
+                return math.nan, math.nan, 0
+            return 100.0 * sq / n, px / n, n
+
+        pct, pix, n = scores(None)
+        part_rows = [(part, *scores(part)) for part in self._part_masks]
+        per_part = pd.DataFrame(
+            part_rows, columns=["keypoint", "pct_mse", "pixel_error", "n_points"]
         )
-
-    valid = _point_valid(y_test) & _point_valid(pred)
-    dx = pred[:, 0::2] - y_test[:, 0::2]
-    dy = pred[:, 1::2] - y_test[:, 1::2]
-    sq = np.where(valid, (dx**2 + dy**2) / 2.0, 0.0)
-    px = np.where(valid, np.hypot(dx * size[:, :1], dy * size[:, 1:]), 0.0)
-
-    def scores(mask: np.ndarray) -> tuple[float, float, int]:
-        n = int(mask.sum())
-        if n == 0:
-            return math.nan, math.nan, 0
-        return 100.0 * float(sq[mask].sum()) / n, float(px[mask].sum()) / n, n
-
-    pct, pix, n = scores(valid)
-    part_rows = []
-    part_arr = np.asarray(parts, dtype=object)
-    for part in dict.fromkeys(parts):
-        mask = valid & (part_arr == part)[None, :]
-        part_rows.append((part, *scores(mask)))
-    per_part = pd.DataFrame(part_rows, columns=["keypoint", "pct_mse", "pixel_error", "n_points"])
-    logger.info("%s: %%-MSE %.4f, %.2f px over %d points", name, pct, pix, n)
-    return RegressionResult(
-        pct_mse=pct,
-        pixel_error=pix,
-        per_part=per_part,
-        n_points=n,
-        n_train=int(ok_train.sum()),
-        n_test=int(ok_test.sum()),
-        dropped_train=dropped_train,
-        dropped_test=dropped_test,
-        predictions=pred,
-    )
+        logger.info("%s: %%-MSE %.4f, %.2f px over %d points", self.name, pct, pix, n)
+        return RegressionResult(
+            pct_mse=pct,
+            pixel_error=pix,
+            per_part=per_part,
+            n_points=n,
+            n_train=self.n_train,
+            n_test=self.n_test,
+            dropped_train=self.dropped_train,
+            dropped_test=self.dropped_test,
+            predictions=predictions,
+        )

@@ -255,7 +255,8 @@ def iter_tables(
     if not path.is_file():
         raise ArtifactError(f"{path}: artifact does not exist")
     try:
-        file = pq.ParquetFile(path)
+        # pre_buffer (pyarrow's default) would read every row group's columns up front.
+        file = pq.ParquetFile(path, pre_buffer=False)
         schema = file.schema_arrow
     except (pa.ArrowException, OSError) as exc:
         raise ArtifactError(f"{path}: not a readable Parquet file ({exc})") from exc

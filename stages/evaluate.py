@@ -42,7 +42,7 @@ from __future__ import annotations
 import itertools
 import logging
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pyarrow as pa
@@ -157,6 +157,7 @@ STAGE = Stage(
         "stages.evaluate",
         "classifiers.validation",
         "evaluation.bouts",
+        "evaluation.chunks",
         "evaluation.identity",
         "evaluation.metrics",
         "evaluation.regression",
@@ -395,22 +396,160 @@ def _frame_size(v: VideoSpec) -> tuple[int, int]:
     return info.width, info.height
 
 
-def _within_video(gt, tracks, v: VideoSpec, notes: list[str]):
-    """The ground-truth rows of frames the video has (one tracks row per frame and agent).
+@dataclass
+class _GTVideo:
+    """What a first pass over one video's tables found, for the keypoint regression.
 
-    Rows past the video's last frame have no masks or keypoints to compare with: they are
-    dropped and said so, not counted as frames where an agent was not found.
+    ``n`` is the video's frame count (last tracks frame + 1); the ``*_ordered`` flags say
+    whether a table's rows are in frame order (else :class:`evaluation.chunks.FrameStream`
+    sorts them); the rest is of the ground-truth rows of frames below ``n``.
     """
-    n = int(tracks["frame"].max()) + 1 if len(tracks) else 0
-    beyond = gt["frame"] >= n
-    if beyond.any():
-        frames = gt.loc[beyond, "frame"]
-        notes.append(
-            f"{v.keypoints_gt}: {frames.nunique()} ground-truth frame(s) of video {v.id!r} "
-            f"({int(frames.min())}..{int(frames.max())}) lie beyond its last frame {n - 1}: "
-            "not scored"
-        )
-    return gt[~beyond]
+
+    spec: VideoSpec
+    n: int = 0
+    rows: int = 0
+    tracks_ordered: bool = True
+    gt_ordered: bool = True
+    heat_ordered: bool = True
+    beyond: list = field(default_factory=list)
+    visible_points: int = 0
+    visible_names: set = field(default_factory=set)
+    agents: set = field(default_factory=set)
+    pairs: dict = field(default_factory=dict)
+    heat_pairs: set = field(default_factory=set)
+
+
+def _gt_file(v: VideoSpec):
+    """The keypoints_gt file of ``v`` opened for batches, and the columns to read.
+
+    Raises the errors of :func:`pipeline.keypoints_gt.read_keypoints_gt` (missing or
+    unreadable file, missing column).
+    """
+    import pyarrow.parquet as pq
+
+    from pipeline.keypoints_gt import COLUMNS, KeypointsGTError
+
+    path = v.keypoints_gt
+    if not path.is_file():
+        raise KeypointsGTError(f"{path}: keypoints_gt file does not exist")
+    try:
+        # No pre-buffering: it would hold every row group of the file at once.
+        file = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 20)
+        names = file.schema_arrow.names
+    except (pa.ArrowException, OSError) as exc:
+        raise KeypointsGTError(f"{path}: not a readable Parquet file ({exc})") from exc
+    for c in COLUMNS:
+        if c not in names:
+            raise KeypointsGTError(
+                f"{path}: keypoints_gt has no column {c!r} (needs {', '.join(COLUMNS)})"
+            )
+    return file, [*COLUMNS, "visible"] if "visible" in names else list(COLUMNS)
+
+
+def _gt_batches(v: VideoSpec, n: int | None = None) -> Iterator[pa.Table]:
+    """The keypoints_gt rows of video ``v`` (of frames below ``n`` if given), batch by batch.
+
+    Without ``video_id`` (the rows are all of ``v``); other columns as in the file.
+    """
+    import pyarrow.compute as pc
+
+    from pipeline.keypoints_gt import KeypointsGTError
+
+    file, columns = _gt_file(v)
+    try:
+        for batch in file.iter_batches(batch_size=65_536, columns=columns):
+            keep = pc.equal(pc.cast(batch.column("video_id"), pa.string()), v.id)
+            if n is not None:
+                keep = pc.and_(keep, pc.less(batch.column("frame"), n))
+            yield pa.Table.from_batches([batch]).filter(keep).drop_columns(["video_id"])
+    except (pa.ArrowException, OSError) as exc:
+        raise KeypointsGTError(f"{v.keypoints_gt}: not a readable Parquet file ({exc})") from exc
+
+
+def _gt_stream(s: _GTVideo):
+    from evaluation.chunks import FrameStream
+
+    file, columns = _gt_file(s.spec)
+    schema = pa.schema([file.schema_arrow.field(c) for c in columns if c != "video_id"])
+    return FrameStream(
+        lambda: _gt_batches(s.spec, s.n), schema, s.gt_ordered, str(s.spec.keypoints_gt)
+    )
+
+
+def _artifact_stream(ctx, stage: str, artifact: str, v: VideoSpec, columns, ordered: bool):
+    """An upstream table of ``v`` (only ``columns``) as a :class:`evaluation.chunks.FrameStream`."""
+    import pyarrow.parquet as pq
+
+    from evaluation.chunks import FrameStream
+
+    path = ctx.upstream_path(stage, artifact, v.id)
+    batches = ctx.iter_table(stage, artifact, v.id, columns=list(columns))
+    schema = pq.read_schema(path)
+    return FrameStream(
+        lambda: batches, pa.schema([schema.field(c) for c in columns]), ordered, str(path)
+    )
+
+
+def _first_pass(ctx, v: VideoSpec, use_kp: bool) -> _GTVideo:
+    """One pass over the video's tracks, ground truth and heatmaps (see :class:`_GTVideo`)."""
+    import numpy as np
+
+    from evaluation.chunks import FrameOrder
+    from pipeline.keypoints_gt import KeypointsGTError
+
+    s = _GTVideo(v)
+    order = FrameOrder()
+    for t in ctx.iter_table("segment", "tracks", v.id, columns=["frame"]):
+        frames = t.column("frame").to_numpy()
+        order.add(frames)
+        if len(frames):
+            s.n = max(s.n, int(frames.max()) + 1)
+    s.tracks_ordered = order.ordered
+    order = FrameOrder()
+    for t in _gt_batches(v):
+        s.rows += t.num_rows
+        frames = t.column("frame").to_numpy()
+        order.add(frames)
+        within = frames < s.n
+        if not within.all():
+            s.beyond.append(np.unique(frames[~within]))
+        gt = t.filter(within).to_pandas()
+        visible = _visible(gt)
+        s.visible_points += len(visible)
+        s.visible_names.update(str(k) for k in visible["keypoint"].unique())
+        s.agents.update(str(a) for a in gt["agent"].unique())
+        for pair in gt[["agent", "keypoint"]].drop_duplicates().itertuples(index=False):
+            s.pairs.setdefault(tuple(pair))
+    if not s.rows:
+        raise KeypointsGTError(f"{v.keypoints_gt}: keypoints_gt has no rows with video_id {v.id!r}")
+    s.gt_ordered = order.ordered
+    if use_kp:
+        order = FrameOrder()
+        for t in ctx.iter_table("heatmaps", "", v.id, columns=["frame", "agent", "keypoint"]):
+            order.add(t.column("frame").to_numpy())
+            pairs = t.select(["agent", "keypoint"]).group_by(["agent", "keypoint"]).aggregate([])
+            agent, keypoint = (pairs.column(c).to_pylist() for c in ("agent", "keypoint"))
+            s.heat_pairs.update(zip(agent, keypoint, strict=True))
+        s.heat_ordered = order.ordered
+    return s
+
+
+def _beyond_note(s: _GTVideo, notes: list[str]) -> None:
+    """Ground-truth rows past the video's last frame have nothing to compare with: say so.
+
+    They are left out (:func:`_gt_batches` with ``n``), not counted as frames where an agent
+    was not found.
+    """
+    import numpy as np
+
+    if not s.beyond:
+        return
+    frames = np.unique(np.concatenate(s.beyond))
+    notes.append(
+        f"{s.spec.keypoints_gt}: {len(frames)} ground-truth frame(s) of video {s.spec.id!r} "
+        f"({int(frames.min())}..{int(frames.max())}) lie beyond its last frame {s.n - 1}: "
+        "not scored"
+    )
 
 
 def _visible(gt):
@@ -420,7 +559,7 @@ def _visible(gt):
     return gt[ok]
 
 
-def _gt_problem(gt_videos: list[VideoSpec], gts: dict, notes: list[str]) -> str | None:
+def _gt_problem(gt_videos: list[_GTVideo], notes: list[str]) -> str | None:
     """Why the ground truth cannot score a regression (None if it can); notes a mismatch.
 
     Without a visible point on one side, or with no keypoint name that train and test share,
@@ -428,12 +567,11 @@ def _gt_problem(gt_videos: list[VideoSpec], gts: dict, notes: list[str]) -> str 
     """
     names: dict[str, set[str]] = {}
     for split in ("train", "test"):
-        vids = [v for v in gt_videos if v.split == split]
-        seen = [_visible(gts[v.id]) for v in vids]
-        if not any(len(t) for t in seen):
-            files = ", ".join(sorted({str(v.keypoints_gt) for v in vids}))
+        vids = [s for s in gt_videos if s.spec.split == split]
+        if not any(s.visible_points for s in vids):
+            files = ", ".join(sorted({str(s.spec.keypoints_gt) for s in vids}))
             return f"the {split} ground truth ({files}) has no visible point (all NaN or hidden)"
-        names[split] = {str(k) for t in seen for k in t["keypoint"].unique()}
+        names[split] = {k for s in vids for k in s.visible_names}
     common = names["train"] & names["test"]
     only_train = sorted(names["train"] - common)
     only_test = sorted(names["test"] - common)
@@ -450,20 +588,84 @@ def _gt_problem(gt_videos: list[VideoSpec], gts: dict, notes: list[str]) -> str 
     return None
 
 
-def _regression(ctx, notes: list[str]) -> list[tuple]:
-    """Metric rows of the keypoint regression from each input set."""
+def _match_agents(ctx, s: _GTVideo, agents: list[int]):
+    """:func:`evaluation.regression.match_gt_agents` of one video, a window of frames at a time."""
     import numpy as np
-    import pandas as pd
 
+    from evaluation.chunks import windows
+    from evaluation.regression import agent_votes, assign_agents
+
+    names = sorted(s.agents)
+    streams = [
+        _gt_stream(s),
+        _artifact_stream(
+            ctx, "segment", "tracks", s.spec, ("frame", "agent", "cx", "cy"), s.tracks_ordered
+        ),
+    ]
+    votes, frames = np.zeros((len(names), len(agents))), 0
+    for gt, tracks in windows(streams):
+        v, f = agent_votes(gt, tracks, names, agents)
+        votes += v
+        frames += f
+    return assign_agents(votes, names, agents, frames)
+
+
+class _TestFrames:
+    """Test frames for the input sets' regressions, scored every ``chunk`` frames or more.
+
+    Frames of consecutive windows (and videos) are pooled first, so a test split of up to
+    ``chunk`` frames is scored in one piece, exactly as before streaming.
+    """
+
+    def __init__(self, regressions: dict, chunk: int):
+        self.regressions = regressions
+        self.chunk = chunk
+        self.frames = 0
+        self._pending: list[tuple] = []
+        self._rows = 0
+
+    def add(self, y, inputs: dict, size: tuple[int, int]) -> None:
+        import numpy as np
+
+        self._pending.append((y, inputs, np.tile(size, (len(y), 1))))
+        self._rows += len(y)
+        self.frames += len(y)
+        if self._rows >= self.chunk:
+            self.flush()
+
+    def flush(self) -> None:
+        import numpy as np
+
+        if not self._pending:
+            return
+        y = np.concatenate([p[0] for p in self._pending])
+        size = np.concatenate([p[2] for p in self._pending])
+        for name, reg in self.regressions.items():
+            reg.score(np.concatenate([p[1][name] for p in self._pending]), y, size)
+        self._pending, self._rows = [], 0
+
+
+def _regression(ctx, notes: list[str], chunk: int | None = None) -> list[tuple]:
+    """Metric rows of the keypoint regression from each input set.
+
+    Every table is read a window of ``chunk`` frames at a time (default
+    :data:`evaluation.chunks.FRAME_CHUNK`): a first pass over each video collects what the
+    checks, the agent matching and the column order need, then the train frames' inputs and
+    targets are built window by window and kept (the fit needs them all), and the test
+    frames are scored window by window (:class:`evaluation.regression.KeypointRegression`),
+    so memory does not grow with the test videos.
+    """
+    import numpy as np
+
+    from evaluation.chunks import FRAME_CHUNK, windows
     from evaluation.regression import (
+        KeypointRegression,
         keypoint_matrix,
-        keypoint_regression,
         mask_centroid_inputs,
         mask_ellipse_inputs,
-        match_gt_agents,
     )
-    from pipeline.keypoints_gt import read_keypoints_gt
 
+    chunk = chunk or FRAME_CHUNK
     gt_videos = [v for v in ctx.videos if v.keypoints_gt is not None]
     if not any(v.split == "train" for v in gt_videos) or not any(
         v.split == "test" for v in gt_videos
@@ -473,26 +675,27 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
             "test videos: skipped"
         )
         return []
-    gts = {v.id: read_keypoints_gt(v.keypoints_gt, v.id) for v in gt_videos}
-    agents = list(range(1, ctx.project.agents + 1))
-    tracks = {v.id: ctx.read_frame("segment", "tracks", v.id) for v in gt_videos}
     for v in gt_videos:
-        gts[v.id] = _within_video(gts[v.id], tracks[v.id], v, notes)
-    problem = _gt_problem(gt_videos, gts, notes)
+        _gt_file(v)
+    use_kp = ctx.config.keypoints
+    info = {v.id: _first_pass(ctx, v, use_kp) for v in gt_videos}
+    for s in info.values():
+        _beyond_note(s, notes)
+    problem = _gt_problem(list(info.values()), notes)
     if problem:
         notes.append(f"keypoint regression skipped: {problem}")
         return []
-    names = sorted({str(a) for t in gts.values() for a in t["agent"]})
+    agents = list(range(1, ctx.project.agents + 1))
+    names = sorted({a for s in info.values() for a in s.agents})
     renumber: dict[str, dict[int, int]] = {}
     if ctx.config.match_agents and len(names) <= len(agents):
         # Renumber each video's slots in its GT agents' order: input slot k then follows the
         # same animal (GT agent) in every video, and the targets keep their own order.
         for v in gt_videos:
-            m = match_gt_agents(gts[v.id], tracks[v.id], agents, source=str(v.keypoints_gt))
+            m = _match_agents(ctx, info[v.id], agents)
             owned = [m.slot_of[g] for g in names if g in m.slot_of]
             order_slots = owned + [a for a in agents if a not in owned]
             renumber[v.id] = {old: new for new, old in enumerate(order_slots, start=1)}
-            tracks[v.id] = tracks[v.id].assign(agent=tracks[v.id]["agent"].map(renumber[v.id]))
             order = ", ".join(f"{g} -> slot {s}" for g, s in sorted(m.slot_of.items()))
             notes.append(
                 f"{v.id}: ground-truth agents matched to mask slots ({order}; agreement "
@@ -512,67 +715,81 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
             f"{len(agents)} mask slots: not matched to slots, so each video's targets keep "
             "their own agent order"
         )
-    use_kp = ctx.config.keypoints
-    heat = {v.id: ctx.read_frame("heatmaps", "", v.id) for v in gt_videos} if use_kp else {}
-    for vid, table in heat.items():
-        if vid in renumber:
-            # Only mask slots are renumbered: agent 0 (the whole frame, ``masking: none``) is no
-            # slot and stays agent 0.
-            slots = table["agent"].map(renumber[vid])
-            heat[vid] = table.assign(
-                agent=slots.fillna(table["agent"]).astype(table["agent"].dtype)
-            )
 
-    def pairs(tables):
-        # Distinct (agent, keypoint) pairs through pandas, so each is one input column.
-        found = pd.concat([t[["agent", "keypoint"]] for t in tables]).drop_duplicates()
-        return sorted(
-            map(tuple, found.itertuples(index=False)), key=lambda c: (str(c[0]), str(c[1]))
-        )
+    def key(c):
+        return (str(c[0]), str(c[1]))
 
-    gt_cols = pairs(gts.values())
-    kp_cols = pairs(heat.values()) if use_kp else []
+    # Distinct (agent, keypoint) pairs, each one input column, in first-seen order before
+    # the (stable) sort. Only mask slots are renumbered: agent 0 (the whole frame,
+    # ``masking: none``) is no slot and stays agent 0.
+    gt_cols = sorted(dict.fromkeys(p for s in info.values() for p in s.pairs), key=key)
+    kp_cols = sorted(
+        {(renumber.get(vid, {}).get(a, a), k) for vid, s in info.items() for a, k in s.heat_pairs},
+        key=key,
+    )
     parts = [str(k) for _, k in gt_cols]
-    sets: dict[str, dict[str, list]] = {}
-    ys: dict[str, list] = {"train": [], "test": []}
-    sizes = []
-    for v in gt_videos:
-        size = _frame_size(v)
-        frames = np.sort(gts[v.id]["frame"].unique())
-        src = str(v.keypoints_gt)
-        y, _ = keypoint_matrix(gts[v.id], frames, size, columns=gt_cols, source=src)
-        ys[v.split].append(y)
-        if v.split == "test":
-            sizes.append(np.tile(size, (len(frames), 1)))
-        tsrc = str(ctx.upstream_path("segment", "tracks", v.id))
-        cen, _ = mask_centroid_inputs(tracks[v.id], frames, size, agents, source=tsrc)
-        ell, _ = mask_ellipse_inputs(tracks[v.id], frames, size, agents, source=tsrc)
-        inputs = [("mask_centroid", cen), ("mask_ellipse", ell)]
+    ellipse = ("frame", "agent", "cx", "cy", "angle", "major", "minor")
+
+    def frames_of(v: VideoSpec) -> Iterator[tuple]:
+        """(targets, [(input set, inputs)]) of the video's GT frames, window by window."""
+        s, size = info[v.id], _frame_size(v)
+        streams = [
+            _gt_stream(s),
+            _artifact_stream(ctx, "segment", "tracks", v, ellipse, s.tracks_ordered),
+        ]
         if use_kp:
-            kp, _ = keypoint_matrix(
-                heat[v.id],
-                frames,
-                size,
-                columns=kp_cols,
-                source=str(ctx.upstream_path("heatmaps", "", v.id)),
-            )
-            inputs = [("keypoints", kp), *inputs, ("keypoints+centroid", np.hstack([kp, cen]))]
-        for name, x in inputs:
-            sets.setdefault(name, {"train": [], "test": []})[v.split].append(x)
-    y_train, y_test = np.concatenate(ys["train"]), np.concatenate(ys["test"])
-    size_test = np.concatenate(sizes)
+            kp = ("frame", "agent", "keypoint", "x", "y")
+            streams.append(_artifact_stream(ctx, "heatmaps", "", v, kp, s.heat_ordered))
+        src = str(v.keypoints_gt)
+        tsrc = str(ctx.upstream_path("segment", "tracks", v.id))
+        for gt, tracks, *heat in windows(streams, chunk):
+            if v.id in renumber:
+                tracks = tracks.assign(agent=tracks["agent"].map(renumber[v.id]))
+                for i, table in enumerate(heat):
+                    slots = table["agent"].map(renumber[v.id])
+                    heat[i] = table.assign(
+                        agent=slots.fillna(table["agent"]).astype(table["agent"].dtype)
+                    )
+            frames = np.sort(gt["frame"].unique())
+            y, _ = keypoint_matrix(gt, frames, size, columns=gt_cols, source=src)
+            cen, _ = mask_centroid_inputs(tracks, frames, size, agents, source=tsrc)
+            ell, _ = mask_ellipse_inputs(tracks, frames, size, agents, source=tsrc)
+            inputs = [("mask_centroid", cen), ("mask_ellipse", ell)]
+            if use_kp:
+                kp, _ = keypoint_matrix(
+                    heat[0],
+                    frames,
+                    size,
+                    columns=kp_cols,
+                    source=str(ctx.upstream_path("heatmaps", "", v.id)),
+                )
+                inputs = [("keypoints", kp), *inputs, ("keypoints+centroid", np.hstack([kp, cen]))]
+            yield y, inputs, size
+
+    # The fit needs every train frame; the test frames are only scored, a chunk at a time.
+    ys, xs = [], {}
+    for v in gt_videos:
+        if v.split == "train":
+            for y, inputs, _ in frames_of(v):
+                ys.append(y)
+                for name, x in inputs:
+                    xs.setdefault(name, []).append(x)
+    y_train = np.concatenate(ys)
+    regs = {
+        name: KeypointRegression(np.concatenate(x), y_train, parts, name=name)
+        for name, x in xs.items()
+    }
+    del ys, xs, y_train
+    test = _TestFrames(regs, chunk)
+    for v in gt_videos:
+        if v.split == "test":
+            for y, inputs, size in frames_of(v):
+                test.add(y, dict(inputs), size)
+    test.flush()
     rows: list[tuple] = []
     dropped: dict[int, list[str]] = {}
-    for name, xs in sets.items():
-        result = keypoint_regression(
-            np.concatenate(xs["train"]),
-            y_train,
-            np.concatenate(xs["test"]),
-            y_test,
-            size_test,
-            parts,
-            name=name,
-        )
+    for name, reg in regs.items():
+        result = reg.result()
         rows.extend(result.as_rows(name))
         if result.n_points == 0:
             notes.append(
@@ -583,7 +800,7 @@ def _regression(ctx, notes: list[str]) -> list[tuple]:
             dropped.setdefault(result.dropped_test, []).append(name)
     for count, names in dropped.items():
         notes.append(
-            f"keypoint regression from {', '.join(names)}: {count} of {len(y_test)} test "
+            f"keypoint regression from {', '.join(names)}: {count} of {test.frames} test "
             "frames have missing inputs (an agent not found) and are not scored"
         )
     return rows
@@ -606,28 +823,38 @@ def _mask_pngs(path: Path, video_id: str | None = None) -> Iterator[tuple[int, b
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
-    file = pq.ParquetFile(path)
+    # No pre-buffering: it would read every row group's PNGs before the first batch.
+    file = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 20)
     keys = ["frame"]
     if video_id is not None and "video_id" in file.schema_arrow.names:
         keys = ["video_id", "frame"]
 
-    def rows():
-        for batch in file.iter_batches(columns=[*keys, "labels_png"], batch_size=64):
+    def batches(columns):
+        for batch in file.iter_batches(columns=columns, batch_size=64):
             if "video_id" in keys:
                 ids = pc.cast(batch.column("video_id"), pa.string())
                 batch = batch.filter(pc.equal(ids, video_id))
+            yield batch
+
+    def rows():
+        for batch in batches([*keys, "labels_png"]):
             yield from zip(
                 batch.column("frame").to_pylist(),
                 batch.column("labels_png").to_pylist(),
                 strict=True,
             )
 
-    table = pq.read_table(path, columns=keys)
-    frames = table.column("frame").to_numpy()
-    if "video_id" in keys:
-        ids = pc.cast(table.column("video_id"), pa.string()).to_numpy(zero_copy_only=False)
-        frames = frames[ids == video_id]
-    if np.any(np.diff(frames) <= 0):
+    # A first pass over the frame numbers only: are they strictly increasing?
+    ordered, last = True, None
+    for batch in batches(keys):
+        frames = batch.column("frame").to_numpy()
+        if len(frames) == 0:
+            continue
+        if (last is not None and frames[0] <= last) or np.any(np.diff(frames) <= 0):
+            ordered = False
+            break
+        last = frames[-1]
+    if not ordered:
         logger.info("%s: mask rows of %s are not in frame order: sorting", path, video_id)
         yield from sorted(rows(), key=lambda r: r[0])
     else:
@@ -791,11 +1018,47 @@ def mask_quality(workdir: Path, videos: list[VideoSpec]) -> list:
     return out
 
 
+def _complete_frames(ctx, v: VideoSpec):
+    """Frames of ``v``'s heatmaps where every point is finite (all its frames when none is).
+
+    Read in batches; per frame of the video it keeps two flags (2 bytes a frame).
+    """
+    import numpy as np
+
+    seen = np.zeros(0, bool)
+    broken = np.zeros(0, bool)
+    for t in ctx.iter_table("heatmaps", "", v.id, columns=["frame", "x", "y"]):
+        frames = t.column("frame").to_numpy()
+        if not len(frames):
+            continue
+        if frames.max() >= len(seen):
+            grow = max(int(frames.max()) + 1, 2 * len(seen)) - len(seen)
+            seen = np.concatenate([seen, np.zeros(grow, bool)])
+            broken = np.concatenate([broken, np.zeros(grow, bool)])
+        x, y = t.column("x").to_numpy(), t.column("y").to_numpy()
+        seen[frames] = True
+        broken[frames[~(np.isfinite(x) & np.isfinite(y))]] = True
+    complete = np.flatnonzero(seen & ~broken)
+    return (complete if len(complete) else np.flatnonzero(seen)).astype(np.int32)
+
+
+def _heat_rows(ctx, v: VideoSpec, frames):
+    """The heatmaps rows of ``frames`` (file order), as a DataFrame."""
+    import numpy as np
+    import pyarrow.compute as pc
+
+    wanted = pa.array(np.unique(frames), pa.int32())
+    parts = [
+        t.filter(pc.is_in(t.column("frame"), value_set=wanted))
+        for t in ctx.iter_table("heatmaps", "", v.id)
+    ]
+    return pa.concat_tables(parts).to_pandas()
+
+
 def _stills(ctx, n: int) -> list[tuple[str, object]]:
     """Up to ``n`` test frames (spread over the test videos) with the keypoints drawn."""
     import cv2
     import numpy as np
-    import pandas as pd
 
     from pipeline.video import read_frames
 
@@ -807,13 +1070,9 @@ def _stills(ctx, n: int) -> list[tuple[str, object]]:
     for v, k in zip(test, per_video, strict=True):
         if k == 0:
             continue
-        heat = ctx.read_frame("heatmaps", "", v.id)
-        finite = pd.Series(np.isfinite(heat["x"]) & np.isfinite(heat["y"]), index=heat["frame"])
-        complete = finite.groupby(level=0).all()
-        frames = complete.index[complete.to_numpy()].to_numpy()
-        if len(frames) == 0:
-            frames = np.sort(heat["frame"].unique())
+        frames = _complete_frames(ctx, v)
         chosen = frames[np.linspace(0, len(frames) - 1, k).round().astype(int)]
+        heat = _heat_rows(ctx, v, chosen)
         images = read_frames(v.source, [int(f) for f in chosen])
         for f, img in zip(chosen, images, strict=True):
             img = np.ascontiguousarray(img if img.ndim == 3 else np.stack([img] * 3, axis=-1))

@@ -376,13 +376,19 @@ def test_whole_frame_keypoints_keep_agent_0_and_each_input_column_once(tmp_path,
 
     torch.set_num_threads(1)
     shapes = {}
-    fit = regression.keypoint_regression
 
-    def spy(x_train, y_train, x_test, y_test, size_test, parts, name="keypoints"):
-        shapes[name] = (x_train.shape, x_test.shape)
-        return fit(x_train, y_train, x_test, y_test, size_test, parts, name=name)
+    class Spy(regression.KeypointRegression):
+        # The stage fits on the train frames and scores the test frames in chunks.
+        def __init__(self, x_train, y_train, parts, *, name="inputs"):
+            shapes[name] = [x_train.shape, (0, None)]
+            super().__init__(x_train, y_train, parts, name=name)
 
-    monkeypatch.setattr(regression, "keypoint_regression", spy)
+        def score(self, x_test, y_test, size):
+            n, _ = shapes[self.name][1]
+            shapes[self.name][1] = (n + x_test.shape[0], x_test.shape[1])
+            return super().score(x_test, y_test, size)
+
+    monkeypatch.setattr(regression, "KeypointRegression", Spy)
     stages = [
         *STAGES[:2],
         _stage("heatmaps", "fake_heatmaps_whole_frame", (Artifact("", HEAT),)),
@@ -390,8 +396,8 @@ def test_whole_frame_keypoints_keep_agent_0_and_each_input_column_once(tmp_path,
     ]
     run_stages(project(tmp_path), stages)
     # 6 keypoints of agent 0, x and y each: 12 columns, one per (agent, keypoint, coordinate)
-    assert shapes["keypoints"] == ((2 * N, 12), (N, 12))
-    assert shapes["keypoints+centroid"] == ((2 * N, 16), (N, 16))
+    assert shapes["keypoints"] == [(2 * N, 12), (N, 12)]
+    assert shapes["keypoints+centroid"] == [(2 * N, 16), (N, 16)]
     m = read_table(tmp_path / "work" / "evaluate" / "metrics.parquet").to_pandas()
     kp = m[(m.metric == "pct_mse/keypoints") & m.behaviour.isna()].value.item()
     assert kp < 0.01
