@@ -24,6 +24,11 @@ A global stage. What it scores depends on what the project provides:
 
 Whatever is missing is skipped and said so in the report (and the log), never scored as 0.
 
+Memory: the keypoint regression, the stills and the mask metrics read their tables a window
+of frames at a time (:mod:`evaluation.chunks`, only the columns they use); what stays per
+frame is the train frames' regression inputs (the fit needs them all), 2 flags per heatmaps
+frame (stills) and 8 G P + G bytes per masked frame (:func:`evaluation.identity.mask_metrics`).
+
 Outputs (``<workdir>/evaluate/``): ``metrics.parquet`` (split, metric, behaviour, seed,
 value; see :func:`evaluation.metrics.score_seeds` and
 :meth:`evaluation.regression.RegressionResult.as_rows` for the metric names),
