@@ -147,7 +147,7 @@ def iter_input(
     if not path.is_file():
         raise InputError(f"{path}: {what} file does not exist")
     try:
-        file = pq.ParquetFile(path)
+        file = pq.ParquetFile(path, pre_buffer=False)
     except (pa.ArrowException, OSError) as exc:
         raise InputError(f"{path}: {what} is not a readable Parquet file ({exc})") from exc
     return _input_batches(file, path, what, list(columns) if columns else None, batch_rows)

@@ -139,7 +139,7 @@ def iter_masks(source: str | Path | pa.Table) -> Iterator[tuple[int, np.ndarray]
     if isinstance(source, pa.Table):
         batches = source.to_batches()
     else:
-        batches = pq.ParquetFile(source).iter_batches(
+        batches = pq.ParquetFile(source, pre_buffer=False).iter_batches(
             columns=["frame", "labels_png"], batch_size=256
         )
     for batch in batches:

@@ -178,7 +178,9 @@ class _ProvisionalMasks:
         self._writer.close()
 
     def batches(self) -> Iterator[pa.RecordBatch]:
-        yield from pq.ParquetFile(self.path).iter_batches(batch_size=BATCH)
+        # pre_buffer=False: by default the reader fetches every row group up front, which for an
+        # hour of label maps is the whole spool in memory.
+        yield from pq.ParquetFile(self.path, pre_buffer=False).iter_batches(batch_size=BATCH)
 
     def remove(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
