@@ -278,19 +278,38 @@ def _batches(
         raise ArtifactError(f"{path}: not a readable Parquet file ({exc})") from exc
 
 
+ROW_GROUP_ROWS = 65_536
+"""Rows per row group that :class:`TableWriter` gathers before writing one."""
+
+ROW_GROUP_BYTES = 16 * 2**20
+"""...or fewer, once the gathered rows hold this many bytes (label maps of large frames)."""
+
+
 class TableWriter:
     """Write a Parquet artifact in row groups (bounded memory), committed atomically on close.
 
-    The temporary file is created with the first batch, so a writer that is never used
-    leaves nothing behind.
+    Batches are gathered up to ``row_group_rows`` rows or ``row_group_bytes`` bytes per row
+    group: a stage that writes a few frames at a time would otherwise leave thousands of
+    tiny row groups, whose index alone costs a reader tens of megabytes to open (74 MB for
+    the heatmaps of a one-hour video written 16 frames a group). The temporary file is
+    created with the first batch, so a writer that is never used leaves nothing behind.
     """
 
-    def __init__(self, path: Path, spec: TableSpec):
+    def __init__(
+        self,
+        path: Path,
+        spec: TableSpec,
+        row_group_rows: int = ROW_GROUP_ROWS,
+        row_group_bytes: int = ROW_GROUP_BYTES,
+    ):
         self.path = path
         self.spec = spec
+        self.row_group_rows, self.row_group_bytes = row_group_rows, row_group_bytes
         self._ctx = None
         self._tmp: Path | None = None
         self._writer: pq.ParquetWriter | None = None
+        self._pending: list[pa.Table] = []
+        self._pending_rows = self._pending_bytes = 0
         self.rows = 0
 
     def write(self, table: pa.Table | Any) -> None:
@@ -303,8 +322,17 @@ class TableWriter:
             self._writer = pq.ParquetWriter(self._tmp, table.schema)
         elif not table.schema.equals(self._writer.schema):
             raise ArtifactError(f"{self.path}: row batch schema differs from the first batch")
-        self._writer.write_table(table)
+        self._pending.append(table)
+        self._pending_rows += table.num_rows
+        self._pending_bytes += table.nbytes
         self.rows += table.num_rows
+        if self._pending_rows >= self.row_group_rows or self._pending_bytes >= self.row_group_bytes:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._pending:
+            self._writer.write_table(pa.concat_tables(self._pending))
+        self._pending, self._pending_rows, self._pending_bytes = [], 0, 0
 
     def __enter__(self) -> TableWriter:
         return self
@@ -314,6 +342,8 @@ class TableWriter:
             if exc_type is None:
                 raise ArtifactError(f"{self.path}: no rows were written")
             return
+        if exc_type is None:
+            self._flush()
         self._writer.close()
         self._ctx.__exit__(exc_type, exc, tb)
 

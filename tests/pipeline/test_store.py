@@ -88,8 +88,17 @@ def test_table_writer_streams_row_groups_and_is_atomic(tmp_path):
     with TableWriter(path, SPEC) as w:
         for _ in range(3):
             w.write(table(2))
-    assert pq.ParquetFile(path).metadata.num_row_groups == 3
+    assert pq.ParquetFile(path).metadata.num_row_groups == 1  # small batches are gathered
     assert read_table(path, SPEC).num_rows == 6
+    with TableWriter(path, SPEC, row_group_rows=4) as w:
+        for _ in range(5):
+            w.write(table(2))
+    assert [pq.ParquetFile(path).metadata.row_group(i).num_rows for i in range(3)] == [4, 4, 2]
+    assert read_table(path, SPEC).column("frame").to_pylist() == [0, 1] * 5
+    with TableWriter(path, SPEC, row_group_bytes=1) as w:  # the byte cap: one group a batch
+        for _ in range(3):
+            w.write(table(2))
+    assert pq.ParquetFile(path).metadata.num_row_groups == 3
 
 
 def test_iter_tables_reads_in_batches_and_checks_first(tmp_path):

@@ -270,7 +270,7 @@ def test_heatmaps_stage_end_to_end(pipeline_run):
     import pyarrow.parquet as pq
 
     from bkind.project import Runner
-    from pipeline.store import read_table
+    from pipeline.store import ROW_GROUP_ROWS, read_table
     from stages.segment import ABSENT
 
     project, stages, manifests = pipeline_run
@@ -282,8 +282,9 @@ def test_heatmaps_stage_end_to_end(pipeline_run):
         assert df["frame"].tolist() == sorted(df["frame"].tolist())
         assert set(df["frame"]) == set(range(N_FRAMES)) and set(df["agent"]) == {1, 2}
         assert set(df["keypoint"]) == set(range(K))
-        # Written in row groups of one batch each: memory does not grow with the video.
-        assert pq.ParquetFile(path).num_row_groups == -(-N_FRAMES // BATCH)
+        # Streamed in batches and gathered into row groups of at most ROW_GROUP_ROWS rows
+        # (pipeline.store.TableWriter): memory does not grow with the video.
+        assert pq.ParquetFile(path).num_row_groups == -(-len(df) // ROW_GROUP_ROWS)
         # An agent without a mask in the segment tracks has NaN rows and the flag; the others
         # have finite values near their mask.
         tracks = pd.read_parquet(work / "segment" / f"{video.id}.tracks.parquet")
