@@ -281,8 +281,9 @@ def _batches(
 ROW_GROUP_ROWS = 65_536
 """Rows per row group that :class:`TableWriter` gathers before writing one."""
 
-ROW_GROUP_BYTES = 16 * 2**20
-"""...or fewer, once the gathered rows hold this many bytes (label maps of large frames)."""
+ROW_GROUP_BYTES = 4 * 2**20
+"""...or fewer, once the gathered rows hold this many bytes (label maps of large frames): the
+writer holds up to twice this while it gathers and concatenates a group."""
 
 
 class TableWriter:
