@@ -46,20 +46,41 @@ STAGES = {
 }
 
 
+#: Runs its arguments as a process and writes "exit code, peak RSS" to the file it is given.
+#: A child's peak RSS counts its parent's at the fork (Linux keeps the larger across exec), so
+#: the stage is started from this small launcher, not from the benchmark, which holds a whole
+#: clip of frames: measured from the benchmark itself, every stage showed at least ~370 MB.
+_LAUNCHER = """
+import os, subprocess, sys
+proc = subprocess.Popen(sys.argv[2:])
+_, status, usage = os.wait4(proc.pid, 0)
+with open(sys.argv[1], "w") as fh:
+    fh.write(f"{os.waitstatus_to_exitcode(status)} {usage.ru_maxrss}")
+"""
+
+
 def run_stage(project: Path, stage: str, log: Path) -> tuple[float, float]:
     """Run one stage in its own process; its wall seconds and peak resident memory (MB)."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     cmd = [sys.executable, "-m", "bkind", "-q", "run", str(project), "--stage", stage]
+    result = log.with_suffix(".peak")
     t0 = time.perf_counter()
     with open(log, "ab") as fh:
-        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env)
-        _, status, usage = os.wait4(proc.pid, 0)
+        subprocess.run(
+            [sys.executable, "-c", _LAUNCHER, str(result), *cmd],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            env=env,
+            check=True,
+        )
     seconds = time.perf_counter() - t0
-    if os.waitstatus_to_exitcode(status) != 0:
+    code, maxrss = map(int, result.read_text().split())
+    result.unlink()
+    if code != 0:
         raise SystemExit(f"{' '.join(cmd)} failed; see {log}")
     # ru_maxrss is in kilobytes on Linux (bytes on macOS).
     scale = 1 / 1024 if sys.platform != "darwin" else 1 / 2**20
-    return seconds, usage.ru_maxrss * scale
+    return seconds, maxrss * scale
 
 
 def tile_video(data: Path, video: dict, frames: int, out: Path) -> dict:
