@@ -1,9 +1,20 @@
-"""The ``features`` stage function: read keypoints and tracks, compute, write one table."""
+"""The ``features`` stage function: read keypoints and tracks, compute, write one table.
+
+The video is worked in chunks of :data:`CHUNK_FRAMES` frames (see
+:class:`stages.features.compute.ChunkedFeatures`), so memory does not grow with its length:
+the heatmaps and tracks tables are read in batches, in frame order, and the features are
+written a row group per chunk. Both tables are written in frame order by the stages that make
+them; a table that is not (written by hand, say) is read whole instead, with a warning, and
+gives the same features. The ground-truth keypoints (``source: gt``) are read whole.
+"""
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -15,9 +26,18 @@ from pipeline.keypoints_gt import KeypointsGTError, read_keypoints_gt
 from pipeline.stage import StageContext
 from pipeline.store import ArtifactError
 from pipeline.video import probe
-from stages.features.compute import KeypointSeries, TrackSeries, compute_features, kp_label
+from stages.features.compute import Chunk, ChunkedFeatures, KeypointSeries, TrackSeries, kp_label
 
 log = logging.getLogger(__name__)
+
+CHUNK_FRAMES = 4096
+"""Frames of features computed and written at a time (the output does not depend on it)."""
+
+BATCH_ROWS = 65_536
+"""Rows of the heatmaps and tracks tables read at a time."""
+
+KEYPOINT_VALUES = ("x", "y", "confidence", "var_x", "var_y", "cov_xy")
+TRACK_VALUES = ("cx", "cy", "area", "angle", "major", "minor")
 
 
 def video_frames(masks_path: Path) -> int:
@@ -47,19 +67,41 @@ def _dense(
         lo = 0 if name == "frame" else 1
         bad = (values < lo) | (values >= hi)
         if bad.any():
-            raise ArtifactError(
-                f"{path}: column {name!r} has value {int(values[bad][0])} outside {lo}..{hi - 1} "
-                f"(the video has {t_len} frames, the project {n_agents} agents)"
-            )
+            raise _range_error(path, name, int(values[bad][0]), lo, hi, t_len, n_agents)
     flat = (frame * n_agents + agent_slot) * n_kp + kp
     uniq, first, counts = np.unique(flat, return_index=True, return_counts=True)
     if (counts > 1).any():
         i = first[np.argmax(counts > 1)]
-        raise ArtifactError(
-            f"{path}: more than one row for frame {int(frame[i])}, agent {int(agent_slot[i]) + 1}, "
-            f"keypoint {int(kp[i])}"
-        )
+        raise _duplicate_error(path, int(frame[i]), int(agent_slot[i]) + 1, int(kp[i]))
     return flat, uniq
+
+
+def _range_error(
+    path: Path, name: str, value: int, lo: int, hi: int, t_len: int, n_agents: int
+) -> ArtifactError:
+    return ArtifactError(
+        f"{path}: column {name!r} has value {value} outside {lo}..{hi - 1} "
+        f"(the video has {t_len} frames, the project {n_agents} agents)"
+    )
+
+
+def _duplicate_error(path: Path, frame: int, agent: int, kp: int) -> ArtifactError:
+    return ArtifactError(
+        f"{path}: more than one row for frame {frame}, agent {agent}, keypoint {kp}"
+    )
+
+
+def _no_keypoints_error(path: Path) -> ArtifactError:
+    return ArtifactError(f"{path}: no keypoints (column 'keypoint' is empty or negative)")
+
+
+def _row_count_error(path: Path, shape: tuple[int, int, int], rows: int, absent: int | None):
+    n_frames, n_agents, n_kp = shape
+    where = f"frame {absent} has no rows" if absent is not None else "some rows are missing"
+    return ArtifactError(
+        f"{path}: expected {n_frames * n_agents * n_kp} rows ({n_frames} frames x {n_agents} agents "
+        f"x {n_kp} keypoints), got {rows}; {where}"
+    )
 
 
 def heatmaps_series(table: pa.Table, n_frames: int, n_agents: int, path: Path) -> KeypointSeries:
@@ -75,7 +117,7 @@ def heatmaps_series(table: pa.Table, n_frames: int, n_agents: int, path: Path) -
         cols["agent"] = cols["agent"] + 1
     n_kp = int(cols["keypoint"].max()) + 1 if table.num_rows else 0
     if n_kp == 0 or cols["keypoint"].min() < 0:
-        raise ArtifactError(f"{path}: no keypoints (column 'keypoint' is empty or negative)")
+        raise _no_keypoints_error(path)
     shape = (n_frames, n_agents, n_kp)
     flat, _ = _dense(
         cols["frame"].astype(np.int64),
@@ -87,11 +129,7 @@ def heatmaps_series(table: pa.Table, n_frames: int, n_agents: int, path: Path) -
     if len(flat) != n_frames * n_agents * n_kp:
         present = np.unique(cols["frame"])
         absent = np.setdiff1d(np.arange(n_frames), present)
-        where = f"frame {int(absent[0])} has no rows" if len(absent) else "some rows are missing"
-        raise ArtifactError(
-            f"{path}: expected {n_frames * n_agents * n_kp} rows ({n_frames} frames x {n_agents} agents "
-            f"x {n_kp} keypoints), got {len(flat)}; {where}"
-        )
+        raise _row_count_error(path, shape, len(flat), int(absent[0]) if len(absent) else None)
     arrays = {}
     for name in ("x", "y", "confidence", "var_x", "var_y", "cov_xy"):
         out = np.full(n_frames * n_agents * n_kp, np.nan)
@@ -159,6 +197,305 @@ def tracks_series(table: pa.Table, n_frames: int, n_agents: int, path: Path) -> 
     return TrackSeries(**arrays)
 
 
+# ---------------------------------------------------------------- streaming the inputs
+
+
+class _RowScan:
+    """The checks of :func:`_dense` and :func:`heatmaps_series`, on a table read in batches.
+
+    It keeps what those functions' errors report, so the same error is raised for the same
+    table: the first out-of-range frame and agent in table order, the duplicate row with the
+    lowest (frame, agent, keypoint), the row count and the first frame without a row. That
+    needs the rows in frame order (the rows of a frame next to each other); at the first row
+    whose frame is lower than the one before, :attr:`in_order` turns False and the scan stops.
+    """
+
+    def __init__(self, n_frames: int, n_agents: int):
+        self.n_frames = n_frames
+        self.n_agents = n_agents
+        self.in_order = True
+        self.rows = 0
+        self.bad_frame: int | None = None  # first frame outside 0..T-1
+        self.agent_below_0: int | None = None  # first agent < 0
+        self.agent_outside: int | None = None  # first agent outside 1..n_agents
+        self.agent_max: int | None = None
+        self.kp_min: int | None = None
+        self.kp_max: int | None = None
+        self.duplicate: tuple[int, int, int] | None = None  # (frame, agent, keypoint)
+        self.absent: int | None = None  # first frame 0..T-1 without a row
+        self._next = 0  # first frame after those seen
+        self._tail: tuple[np.ndarray, ...] | None = None  # rows of the last frame seen
+
+    def add(self, frame: np.ndarray, agent: np.ndarray, kp: np.ndarray) -> bool:
+        """Scan one batch (in table order); False, and nothing more, once out of frame order."""
+        if not len(frame):
+            return True
+        if (self._tail is not None and frame[0] < self._tail[0][-1]) or (np.diff(frame) < 0).any():
+            self.in_order = False
+            return False
+        self.rows += len(frame)
+        if self.bad_frame is None:
+            bad = (frame < 0) | (frame >= self.n_frames)
+            if bad.any():
+                self.bad_frame = int(frame[bad][0])
+        if self.agent_below_0 is None and (agent < 0).any():
+            self.agent_below_0 = int(agent[np.argmax(agent < 0)])
+        outside = (agent < 1) | (agent > self.n_agents)
+        if self.agent_outside is None and outside.any():
+            self.agent_outside = int(agent[np.argmax(outside)])
+        self.agent_max = (
+            int(agent.max()) if self.agent_max is None else max(self.agent_max, int(agent.max()))
+        )
+        self.kp_min = int(kp.min()) if self.kp_min is None else min(self.kp_min, int(kp.min()))
+        self.kp_max = int(kp.max()) if self.kp_max is None else max(self.kp_max, int(kp.max()))
+        present = np.unique(frame[(frame >= 0) & (frame < self.n_frames)])
+        if self.absent is None and len(present):
+            jumps = np.flatnonzero(np.diff(present) > 1)
+            if present[0] > self._next:
+                self.absent = self._next
+            elif len(jumps):
+                self.absent = int(present[jumps[0]]) + 1
+        if len(present):
+            self._next = max(self._next, int(present[-1]) + 1)
+        # Duplicates within complete frames; the last frame may go on in the next batch.
+        if self._tail is not None:
+            frame, agent, kp = (
+                np.concatenate([t, b]) for t, b in zip(self._tail, (frame, agent, kp), strict=True)
+            )
+        cut = int(np.searchsorted(frame, frame[-1]))
+        self._duplicates(frame[:cut], agent[:cut], kp[:cut])
+        self._tail = (frame[cut:], agent[cut:], kp[cut:])
+        return True
+
+    def _duplicates(self, frame: np.ndarray, agent: np.ndarray, kp: np.ndarray) -> None:
+        if self.duplicate is not None or not len(frame):
+            return
+        key = (frame.astype(np.int64) << 32) + ((agent.astype(np.int64) + 32768) << 16) + kp + 32768
+        _, first, counts = np.unique(key, return_index=True, return_counts=True)
+        if (counts > 1).any():
+            i = first[np.argmax(counts > 1)]
+            self.duplicate = (int(frame[i]), int(agent[i]), int(kp[i]))
+
+    def finish(self) -> None:
+        """After the last batch."""
+        if self._tail is not None:
+            self._duplicates(*self._tail)
+            self._tail = None
+        if self.absent is None and self._next < self.n_frames:
+            self.absent = self._next
+
+
+def _scan(batches: Iterator[pa.Table], n_frames: int, n_agents: int) -> _RowScan:
+    scan = _RowScan(n_frames, n_agents)
+    for batch in batches:
+        frame = batch.column("frame").to_numpy().astype(np.int64)
+        agent = batch.column("agent").to_numpy().astype(np.int64)
+        kp = (
+            batch.column("keypoint").to_numpy().astype(np.int64)
+            if "keypoint" in batch.column_names
+            else np.zeros_like(frame)
+        )
+        if not scan.add(frame, agent, kp):
+            break
+    scan.finish()
+    return scan
+
+
+def _heatmaps_layout(scan: _RowScan, path: Path) -> tuple[tuple[int, ...], int]:
+    """Agent ids and keypoint count of a scanned heatmaps table; :func:`heatmaps_series`'s
+    errors, in its order."""
+    n_frames, n_agents = scan.n_frames, scan.n_agents
+    agent_ids: tuple[int, ...] = tuple(range(1, n_agents + 1))
+    whole_frame = scan.rows > 0 and scan.agent_max == 0
+    if whole_frame:
+        agent_ids, n_agents = (0,), 1
+    n_kp = scan.kp_max + 1 if scan.rows else 0
+    if n_kp == 0 or scan.kp_min < 0:
+        raise _no_keypoints_error(path)
+    if scan.bad_frame is not None:
+        raise _range_error(path, "frame", scan.bad_frame, 0, n_frames, n_frames, n_agents)
+    if whole_frame:  # heatmaps_series numbers agent 0 as 1, so it reports agent + 1
+        bad_agent = None if scan.agent_below_0 is None else scan.agent_below_0 + 1
+    else:
+        bad_agent = scan.agent_outside
+    if bad_agent is not None:
+        raise _range_error(path, "agent", bad_agent, 1, n_agents + 1, n_frames, n_agents)
+    if scan.duplicate is not None:
+        frame, agent, kp = scan.duplicate
+        raise _duplicate_error(path, frame, agent + 1 if whole_frame else agent, kp)
+    shape = (n_frames, n_agents, n_kp)
+    if scan.rows != n_frames * n_agents * n_kp:
+        raise _row_count_error(path, shape, scan.rows, scan.absent)
+    return agent_ids, n_kp
+
+
+def _check_tracks(scan: _RowScan, path: Path) -> None:
+    """:func:`tracks_series`'s errors for a scanned tracks table, in its order."""
+    n_frames, n_agents = scan.n_frames, scan.n_agents
+    if scan.bad_frame is not None:
+        raise _range_error(path, "frame", scan.bad_frame, 0, n_frames, n_frames, n_agents)
+    if scan.agent_outside is not None:
+        raise _range_error(path, "agent", scan.agent_outside, 1, n_agents + 1, n_frames, n_agents)
+    if scan.duplicate is not None:
+        raise _duplicate_error(path, *scan.duplicate)
+
+
+Block = tuple[int, int, dict[str, np.ndarray]]
+"""Frames ``lo..hi-1`` as dense arrays (frames first), by value column."""
+
+
+def _row_blocks(
+    batches: Iterator[pa.Table],
+    n_frames: int,
+    shape: tuple[int, int],
+    agent_offset: int,
+    names: list[str],
+) -> Iterator[Block]:
+    """Dense (F, N, K) blocks of consecutive frames from checked rows in frame order.
+
+    Frames without rows are NaN (tracks; a checked heatmaps table has every frame). A
+    frame's rows may be split between two batches: the last frame of a batch waits for the
+    next one. ``agent_offset`` is added to ``agent - 1`` (1 for the whole-frame agent 0).
+    """
+    n_agents, n_kp = shape
+    lo = 0
+    tail: pa.Table | None = None
+
+    def block(rows: pa.Table | None, hi: int) -> Block:
+        arrays = {name: np.full((hi - lo) * n_agents * n_kp, np.nan) for name in names}
+        if rows is not None and rows.num_rows:
+            frame = rows.column("frame").to_numpy().astype(np.int64) - lo
+            slot = rows.column("agent").to_numpy().astype(np.int64) - 1 + agent_offset
+            kp = (
+                rows.column("keypoint").to_numpy().astype(np.int64)
+                if "keypoint" in rows.column_names
+                else 0
+            )
+            flat = (frame * n_agents + slot) * n_kp + kp
+            for name in names:
+                arrays[name][flat] = rows.column(name).to_numpy().astype(np.float64)
+        return lo, hi, {k: v.reshape(hi - lo, n_agents, n_kp) for k, v in arrays.items()}
+
+    for batch in batches:
+        if not batch.num_rows:
+            continue
+        if tail is not None:
+            batch = pa.concat_tables([tail, batch])
+        frame = batch.column("frame").to_numpy()
+        cut = int(np.searchsorted(frame, frame[-1]))
+        if cut:
+            hi = int(frame[-1])
+            yield block(batch.slice(0, cut), hi)
+            lo = hi
+        tail = batch.slice(cut)
+    yield block(tail, n_frames)
+
+
+class _Rolling:
+    """The frames of a chunk's window, from dense blocks in frame order; earlier frames are
+    let go."""
+
+    def __init__(self, blocks: Iterator[Block]):
+        self._blocks = blocks
+        self._lo = 0
+        self._hi = 0
+        self._arrays: dict[str, np.ndarray] | None = None
+
+    def window(self, start: int, stop: int) -> dict[str, np.ndarray]:
+        parts = []
+        if self._arrays is not None:
+            parts.append({k: v[start - self._lo :] for k, v in self._arrays.items()})
+        while self._hi < stop:
+            lo, hi, arrays = next(self._blocks)
+            if lo != self._hi:
+                raise AssertionError(f"block of frames {lo}..{hi - 1} after frame {self._hi - 1}")
+            parts.append(arrays)
+            self._hi = hi
+        self._arrays = {
+            k: np.concatenate([p[k] for p in parts]) if len(parts) > 1 else parts[0][k]
+            for k in parts[0]
+        }
+        self._lo = start
+        return {k: v[: stop - start] for k, v in self._arrays.items()}
+
+
+@dataclass
+class _Source:
+    """Keypoints or tracks of one video, read again for each pass over the chunks.
+
+    ``blocks(names)`` yields the value columns ``names`` as dense blocks in frame order.
+    """
+
+    blocks: Callable[[list[str]], Iterator[Block]]
+    agents: tuple[int, ...] | None = None
+    n_kp: int = 1
+
+    def windows(self, chunks: list[Chunk], names: list[str]) -> Iterator[dict[str, np.ndarray]]:
+        rolling = _Rolling(self.blocks(names))
+        for chunk in chunks:
+            yield rolling.window(chunk.start, chunk.stop)
+
+
+def _dense_source(arrays: dict[str, np.ndarray | None], **kw: Any) -> _Source:
+    """A source of whole-video arrays (read whole: ground truth, or a table out of order)."""
+    n_frames = next(iter(arrays.values())).shape[0]
+    return _Source(
+        lambda names: iter(
+            [(0, n_frames, {n: arrays[n] for n in names if arrays.get(n) is not None})]
+        ),
+        **kw,
+    )
+
+
+def _out_of_order(path: Path) -> None:
+    log.warning(
+        "%s: rows are not in frame order; the table is read whole (memory grows with the video)",
+        path,
+    )
+
+
+def _heatmaps_source(ctx: StageContext, n_frames: int, n_agents: int) -> _Source:
+    """The heatmaps table, checked in one pass over its index columns, then read in batches."""
+    path = ctx.upstream_path("heatmaps")
+    index = ["frame", "agent", "keypoint"]
+    scan = _scan(
+        ctx.iter_table("heatmaps", columns=index, batch_rows=BATCH_ROWS), n_frames, n_agents
+    )
+    if not scan.in_order:
+        _out_of_order(path)
+        kp = heatmaps_series(ctx.read_table("heatmaps"), n_frames, n_agents, path)
+        return _dense_source(
+            {n: getattr(kp, n) for n in KEYPOINT_VALUES}, agents=kp.agents, n_kp=kp.shape[2]
+        )
+    agents, n_kp = _heatmaps_layout(scan, path)
+
+    def blocks(names: list[str]) -> Iterator[Block]:
+        batches = ctx.iter_table("heatmaps", columns=index + names, batch_rows=BATCH_ROWS)
+        return _row_blocks(batches, n_frames, (len(agents), n_kp), int(agents == (0,)), names)
+
+    return _Source(blocks, agents=agents, n_kp=n_kp)
+
+
+def _tracks_source(ctx: StageContext, n_frames: int, n_agents: int) -> _Source:
+    """The segment tracks table, checked in one pass over its index columns, then read in
+    batches."""
+    path = ctx.upstream_path("segment", "tracks")
+    index = ["frame", "agent"]
+    batches = ctx.iter_table("segment", "tracks", columns=index, batch_rows=BATCH_ROWS)
+    scan = _scan(batches, n_frames, n_agents)
+    if not scan.in_order:
+        _out_of_order(path)
+        tracks = tracks_series(ctx.read_table("segment", "tracks"), n_frames, n_agents, path)
+        return _dense_source({n: getattr(tracks, n)[..., None] for n in TRACK_VALUES})
+    _check_tracks(scan, path)
+
+    def blocks(names: list[str]) -> Iterator[Block]:
+        batches = ctx.iter_table("segment", "tracks", columns=index + names, batch_rows=BATCH_ROWS)
+        return _row_blocks(batches, n_frames, (n_agents, 1), 0, names)
+
+    return _Source(blocks)
+
+
 def run(ctx: StageContext) -> None:
     """Compute the features of ``ctx.video`` and write them (one row per frame)."""
     cfg = ctx.config
@@ -179,31 +516,57 @@ def run(ctx: StageContext) -> None:
                 "%s: ground-truth keypoints have no confidence or covariance; those columns are left out",
                 video.id,
             )
+        keypoints = _dense_source({"x": kp.x, "y": kp.y}, agents=kp.agents, n_kp=kp.shape[2])
     else:
-        kp = heatmaps_series(
-            ctx.read_table("heatmaps"), n_frames, n_agents, ctx.upstream_path("heatmaps")
+        keypoints = _heatmaps_source(ctx, n_frames, n_agents)
+    tracks = _tracks_source(ctx, n_frames, n_agents) if cfg.mask_features else None
+    stream = ChunkedFeatures(fps, cfg, n_frames, len(keypoints.agents), CHUNK_FRAMES)
+    names = ["x", "y"]
+    names += ["confidence"] if cfg.include_confidence else []
+    names += ["var_x", "var_y", "cov_xy"] if cfg.include_covariance else []
+
+    def kp_windows(names: list[str]) -> Iterator[KeypointSeries]:
+        for w in keypoints.windows(stream.chunks, names):
+            yield KeypointSeries(**{n: w.get(n) for n in KEYPOINT_VALUES}, agents=keypoints.agents)
+
+    if stream.needs_orientation:
+        stream.orient(kp_windows(["x", "y"]))
+    track_windows: Iterator[TrackSeries | None] = (
+        (
+            TrackSeries(**{n: w[n][..., 0] for n in TRACK_VALUES})
+            for w in tracks.windows(stream.chunks, list(TRACK_VALUES))
         )
-    tracks = None
-    if cfg.mask_features:
-        tracks_path = ctx.upstream_path("segment", "tracks")
-        tracks = tracks_series(ctx.read_table("segment", "tracks"), n_frames, n_agents, tracks_path)
-    features = compute_features(kp, fps, cfg, tracks)
-    table = pa.table(
-        {
-            "video_id": pa.array([video.id] * n_frames, pa.string()),
-            "frame": pa.array(np.arange(n_frames, dtype=np.int32)),
-            **{name: pa.array(values) for name, values in features.items()},
-        }
+        if tracks is not None
+        else itertools.repeat(None)
     )
-    ctx.write_table("", table)
+    n_features = 0
+    with ctx.table_writer("") as writer:
+        for chunk, features in zip(
+            stream.chunks,
+            stream.compute(zip(kp_windows(names), track_windows, strict=False)),
+            strict=True,
+        ):
+            n = chunk.core_stop - chunk.core_start
+            writer.write(
+                pa.table(
+                    {
+                        "video_id": pa.array([video.id] * n, pa.string()),
+                        "frame": pa.array(
+                            np.arange(chunk.core_start, chunk.core_stop, dtype=np.int32)
+                        ),
+                        **{name: pa.array(values) for name, values in features.items()},
+                    }
+                )
+            )
+            n_features = len(features)
     seconds = time.perf_counter() - t0
     ctx.info.update(
         {
             "frames": n_frames,
             "fps": fps,
-            "features": len(features),
-            "keypoints": kp.shape[2],
+            "features": n_features,
+            "keypoints": keypoints.n_kp,
             "seconds": round(seconds, 3),
         }
     )
-    log.info("%s: %d features x %d frames in %.2f s", video.id, len(features), n_frames, seconds)
+    log.info("%s: %d features x %d frames in %.2f s", video.id, n_features, n_frames, seconds)

@@ -12,24 +12,30 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
+import stages.features.run as features_run
 from bkind.project import load_project
 from pipeline.config import stage_config
 from pipeline.keypoints_gt import KeypointsGTError
 from pipeline.masks import MASKS_SCHEMA, encode_label_map
 from pipeline.stage import Artifact, Stage, StageContext
-from pipeline.store import ArtifactError, conform, read_table, write_table
+from pipeline.store import ArtifactError, TableWriter, conform, read_table, write_table
 from stages.features import STAGE as FEATURES
 from stages.features import FeaturesConfig
 from stages.features.compute import (
+    ChunkedFeatures,
     KeypointSeries,
     TrackSeries,
+    _RunningSmooth,
     apply_gaps,
     body_axis,
     compute_features,
+    compute_features_chunked,
+    feature_halo,
+    frame_chunks,
     plan_gaps,
     smooth,
 )
-from stages.features.run import run
+from stages.features.run import heatmaps_series, run, tracks_series
 from stages.heatmaps import STAGE as HEATMAPS
 
 FPS = 30.0
@@ -208,6 +214,135 @@ def test_thousands_of_frames_are_vectorised():
     # positions, speed + accel, distances, axes, pair directions (absolute and relative to the
     # other agent), bearings, relative heading, flags
     assert len(f) == 40 + 40 + 190 + 4 + 180 + 180 + 4 + 2 + 4
+
+
+def _bits(a):
+    return np.asarray(a, np.float32).view(np.uint32)
+
+
+def _assert_same_bits(got, expected):
+    assert list(got) == list(expected)
+    for name in expected:
+        assert got[name].dtype == expected[name].dtype == np.float32, name
+        bad = np.flatnonzero(_bits(got[name]) != _bits(expected[name]))
+        assert not len(bad), f"{name}: frames {bad[:10].tolist()} differ"
+
+
+def _gappy_video(t_len=157, seed=3):
+    """Two rotating three-point bodies and their tracks, with NaN gaps (max_gap 4 in mind) of
+    every kind across the chunk borders of 7 and 50 frames and at the ends of the video."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(t_len)
+    heading = np.stack([0.09 * t, np.pi - 0.05 * t + 0.3 * np.sin(t / 9)], 1)  # (T, N), full turns
+    centre = np.stack(
+        [
+            np.stack([100 + 20 * np.cos(t / 30), 80 + 15 * np.sin(t / 25)], -1),
+            np.stack([160 - 0.4 * t, 90 + 0.2 * t], -1),
+        ],
+        1,
+    )  # (T, N, 2)
+    offs = np.array([12.0, 0.0, -8.0])  # keypoint 0 at the front
+    x = centre[..., None, 0] + np.cos(heading)[..., None] * offs + rng.normal(0, 0.5, (t_len, 2, 3))
+    y = centre[..., None, 1] + np.sin(heading)[..., None] * offs + rng.normal(0, 0.5, (t_len, 2, 3))
+    gaps = [  # (agent, keypoints, first frame, length)
+        (0, [0], 0, 3),  # at the start: never filled
+        (1, [0, 1, 2], 5, 4),  # = max_gap, across the border at 7: filled
+        (0, [0, 1, 2], 12, 5),  # > max_gap, across 14: missing, the axis run breaks
+        (1, [1], 27, 2),  # across 28
+        (0, [1], 48, 6),  # > max_gap, across 50
+        (1, [0, 1, 2], 46, 8),  # across 49 and 50
+        (1, [2], 98, 4),  # across 98 and 100
+        (0, [2], 99, 1),
+        (0, [0, 1], 104, 11),  # long, across 105 and 112
+        (1, [0], 150, 7),  # to the end: never filled
+        (0, [1, 2], 154, 3),
+    ]
+    for n, kps, start, length in gaps:
+        x[start : start + length, n, kps] = np.nan
+        y[start : start + length, n, kps] = np.nan
+    values = {k: rng.random((t_len, 2, 3)) for k in ("confidence", "var_x", "var_y", "cov_xy")}
+    kp = series(x, y, **values)
+    cx, cy = centre[..., 0].copy(), centre[..., 1].copy()
+    cx[12:17, 0] = cy[12:17, 0] = np.nan  # the mask is gone where the keypoints are
+    cx[60:63, 0] = cy[60:63, 0] = np.nan  # track gaps of their own, across 63 ...
+    cx[140:149, 1] = cy[140:149, 1] = np.nan  # ... and 147, longer than max_gap
+    tracks = TrackSeries(
+        cx=cx,
+        cy=cy,
+        area=100 + rng.random((t_len, 2)),
+        angle=heading % np.pi,
+        major=20 + rng.random((t_len, 2)),
+        minor=5 + rng.random((t_len, 2)),
+    )
+    return kp, tracks
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 50])
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        FeaturesConfig(max_gap=4),
+        FeaturesConfig(max_gap=4, smoothing=5, include_confidence=True, include_covariance=True),
+        FeaturesConfig(max_gap=0, smoothing=3),
+        FeaturesConfig(max_gap=9, smoothing=7),
+    ],
+    ids=["gap4", "gap4-smooth5-conf-cov", "gap0-smooth3", "gap9-smooth7"],
+)
+def test_chunked_features_equal_the_whole_video_to_the_bit(chunk, cfg):
+    kp, tracks = _gappy_video()
+    whole = compute_features(kp, FPS, cfg, tracks)
+    # The axis orientation is decided over runs that cross many chunks, and the axis turns
+    # round several times: both must survive the chunking.
+    assert np.isnan(whole["a1_axis_cos"]).any() and np.isfinite(whole["a1_axis_cos"]).sum() > 100
+    _assert_same_bits(compute_features_chunked(kp, FPS, cfg, tracks, chunk), whole)
+    # Videos shorter than the context of one chunk, down to a single frame.
+    for t_len in (1, 2, 3, 4, 9):
+        short = KeypointSeries(*(getattr(kp, n)[:t_len] for n in ("x", "y", "confidence")))
+        few = TrackSeries(
+            **{
+                n: getattr(tracks, n)[:t_len]
+                for n in ("cx", "cy", "area", "angle", "major", "minor")
+            }
+        )
+        _assert_same_bits(
+            compute_features_chunked(short, FPS, cfg, few, chunk),
+            compute_features(short, FPS, cfg, few),
+        )
+
+
+@pytest.mark.parametrize("chunk", [7, 50])
+@pytest.mark.parametrize("window", [3, 9])
+def test_the_running_sums_of_the_smoothing_carry_over_to_the_bit(chunk, window):
+    # A window's sum is a difference of running sums from frame 0, whose rounding depends on
+    # every earlier frame: restarting them per chunk changes float64 bits (which the float32
+    # features seldom show on a short video, so this compares the float64 values).
+    rng = np.random.default_rng(5)
+    values = 1000 + rng.normal(0, 50, (400, 2, 3))
+    values[rng.random(values.shape) < 0.1] = np.nan
+    whole = smooth(values, window)
+    halo = feature_halo(FeaturesConfig(smoothing=window))
+    smoother = _RunningSmooth(window, len(values))
+    for c in frame_chunks(len(values), chunk, halo):
+        got = smoother(values[c.start : c.stop], c)[c.core]
+        np.testing.assert_array_equal(
+            got.view(np.uint64), whole[c.core_start : c.core_stop].view(np.uint64)
+        )
+
+
+def test_chunks_and_their_context():
+    chunks = frame_chunks(20, 8, feature_halo(FeaturesConfig(max_gap=2, smoothing=3)))
+    assert feature_halo(FeaturesConfig(max_gap=2, smoothing=3)) == 2 + 1 + 3
+    assert [(c.start, c.stop, c.core_start, c.core_stop) for c in chunks] == [
+        (0, 14, 0, 8),
+        (2, 20, 8, 16),
+        (10, 20, 16, 20),
+    ]
+    assert chunks[1].core == slice(6, 14)
+    with pytest.raises(ValueError, match="chunk_frames"):
+        frame_chunks(20, 0, 3)
+    stream = ChunkedFeatures(FPS, FeaturesConfig(), 20, 1, 8)
+    with pytest.raises(RuntimeError, match="orient"):
+        next(stream.compute([]))
 
 
 # ---------------------------------------------------------------- the stage
@@ -462,3 +597,140 @@ def test_input_presets_select_the_papers_classifier_inputs(inputs, extra):
     default = compute_features(kp, FPS, FeaturesConfig(), tracks)
     assert "a1_kp00_speed" in default and "mask_a1_area" in default
     assert not any(c.endswith("_conf") for c in default)
+
+
+def _stage_project(tmp_path, x, y, heatmaps=None, tracks=None, features=None):
+    t_len = x.shape[0]
+    path = _project(tmp_path, t_len, features=features)
+    _write_segment(tmp_path / "work", t_len, _tracks_rows(x, y) if tracks is None else tracks)
+    write_table(
+        tmp_path / "work" / "heatmaps" / "v1.parquet",
+        _heatmaps_table(x, y) if heatmaps is None else heatmaps,
+        HEATMAPS.artifacts[0].spec,
+    )
+    return path
+
+
+def _whole_video_table(ctx):
+    """The features table as the stage made it before it streamed: whole tables, one pass."""
+    n_frames, n_agents = ctx.video_frames, ctx.project.agents
+    hm = ctx.upstream_path("heatmaps")
+    kp = heatmaps_series(read_table(hm), n_frames, n_agents, hm)
+    tr = ctx.upstream_path("segment", "tracks")
+    tracks = tracks_series(read_table(tr), n_frames, n_agents, tr)
+    return compute_features(kp, FPS, ctx.config, tracks if ctx.config.mask_features else None)
+
+
+@pytest.mark.parametrize(
+    "features",
+    [{"max_gap": 4}, {"max_gap": 2, "smoothing": 5, "include_confidence": True}],
+    ids=["gap4", "gap2-smooth5-conf"],
+)
+def test_the_stage_streams_chunks_and_writes_the_same_table(tmp_path, monkeypatch, features):
+    # Chunks of 7 frames; batches of 5 rows, so frames are split between batches.
+    monkeypatch.setattr(features_run, "CHUNK_FRAMES", 7)
+    monkeypatch.setattr(features_run, "BATCH_ROWS", 5)
+    x, y = _trajectories(t_len=60)
+    x[:2, 0, 1] = y[:2, 0, 1] = np.nan  # a gap at the start ...
+    x[-3:, 1] = y[-3:, 1] = np.nan  # ... and one at the end
+    tracks = [r for r in _tracks_rows(x, y) if not (r["agent"] == 1 and 12 <= r["frame"] < 16)]
+    path = _stage_project(tmp_path, x, y, tracks=tracks, features=features)
+    written = []
+    write = TableWriter.write
+    monkeypatch.setattr(TableWriter, "write", lambda w, t: written.append(len(t)) or write(w, t))
+    ctx, df = _run(path)
+    ctx.video_frames = len(x)
+    expected = _whole_video_table(ctx)
+    assert list(df.columns) == ["video_id", "frame", *expected]
+    assert df["frame"].tolist() == list(range(60)) and (df["video_id"] == "v1").all()
+    _assert_same_bits({c: df[c].to_numpy() for c in expected}, expected)
+    assert written == [7] * 8 + [4]  # one batch of rows per chunk
+    assert ctx.info["features"] == len(expected) and ctx.info["keypoints"] == 3
+
+
+def test_tables_out_of_frame_order_are_read_whole_with_the_same_result(
+    tmp_path, monkeypatch, caplog
+):
+    monkeypatch.setattr(features_run, "CHUNK_FRAMES", 7)
+    monkeypatch.setattr(features_run, "BATCH_ROWS", 16)
+    x, y = _trajectories(t_len=40)
+    path = _stage_project(tmp_path / "sorted", x, y)
+    _, sorted_df = _run(path)
+    shuffled = _heatmaps_table(x, y).sample(frac=1, random_state=0)
+    tracks = pd.DataFrame(_tracks_rows(x, y)).sample(frac=1, random_state=1)
+    path = _stage_project(tmp_path / "shuffled", x, y, heatmaps=shuffled, tracks=tracks)
+    with caplog.at_level("WARNING", logger="stages.features.run"):
+        _, df = _run(path)
+    assert caplog.text.count("not in frame order") == 2  # heatmaps and tracks
+    pd.testing.assert_frame_equal(df, sorted_df)
+
+
+def _first_error(fn):
+    try:
+        fn()
+    except ArtifactError as exc:
+        return str(exc)
+    return None
+
+
+@pytest.mark.parametrize("batch_rows", [3, 65_536])
+def test_streamed_tables_fail_with_the_whole_table_errors(
+    tmp_path, monkeypatch, caplog, batch_rows
+):
+    # Each broken table gives the error the whole-table readers give, in the same order.
+    monkeypatch.setattr(features_run, "CHUNK_FRAMES", 4)
+    monkeypatch.setattr(features_run, "BATCH_ROWS", batch_rows)
+    x, y = _trajectories(t_len=12)
+    hm = _heatmaps_table(x, y)
+    tr = pd.DataFrame(_tracks_rows(x, y))
+    last = len(hm) - 1
+    # Rows stay in frame order (the streamed checks), but for the last case (read whole).
+    broken_heatmaps = {
+        "missing frame": hm.query("frame != 7"),
+        "missing rows": hm.drop(index=[50, 51]),
+        "missing last frame": hm.query("frame != 11"),
+        # frame 6 is rows 36..41: (6, 2, 2) is repeated before (6, 1, 0), which is reported
+        "duplicates": hm.iloc[[*range(42), 41, 36, *range(42, len(hm))]],
+        "frame out of range": hm.assign(frame=np.where(hm.index == last, 12, hm["frame"])),
+        "negative frame": hm.assign(frame=np.where(hm.index == 0, -1, hm["frame"])),
+        "frame, then agent": hm.assign(
+            frame=np.where(hm.index == last, 12, hm["frame"]),
+            agent=np.where(hm.index == 20, 3, hm["agent"]),
+        ),
+        "agent out of range": hm.assign(agent=np.where(hm.index == 20, 3, hm["agent"])),
+        "negative keypoint": hm.assign(keypoint=np.where(hm.index == 20, -1, hm["keypoint"])),
+        "empty": hm.iloc[:0],
+        "whole frame, negative agent": hm.query("agent == 1").assign(
+            agent=lambda d: np.where(np.arange(len(d)) == 9, -1, 0)
+        ),
+        "whole frame, duplicate": pd.concat([hm.query("agent == 1").iloc[:5]] * 2)
+        .sort_values("frame", kind="stable")
+        .assign(agent=0),
+        "out of order, duplicate": hm.iloc[[*range(40), 38, 31, *range(40, len(hm))]],
+    }
+    broken_tracks = {
+        "duplicate track": pd.concat([tr.iloc[:9], tr.iloc[[8]], tr.iloc[9:]]),
+        "track frame out of range": tr.assign(
+            frame=np.where(tr.index == tr.index[-1], 12, tr["frame"])
+        ),
+        "track agent out of range": tr.assign(agent=np.where(tr.index == 5, 0, tr["agent"])),
+    }
+    cases = [(k, v, None) for k, v in broken_heatmaps.items()]
+    cases += [(k, None, v.to_dict("records")) for k, v in broken_tracks.items()]
+    for i, (name, heatmaps, tracks) in enumerate(cases):
+        path = _stage_project(tmp_path / str(i), x, y, heatmaps=heatmaps, tracks=tracks)
+        hm_path = tmp_path / str(i) / "work" / "heatmaps" / "v1.parquet"
+        tr_path = tmp_path / str(i) / "work" / "segment" / "v1.tracks.parquet"
+
+        def whole():
+            heatmaps_series(read_table(hm_path), 12, 2, hm_path)  # noqa: B023
+            tracks_series(read_table(tr_path), 12, 2, tr_path)  # noqa: B023
+
+        expected = _first_error(whole)
+        assert expected is not None, name
+        assert _first_error(lambda: _run(path)) == expected, name  # noqa: B023
+        assert not (tmp_path / str(i) / "work" / "features").exists() or not any(
+            (tmp_path / str(i) / "work" / "features").iterdir()
+        ), name
+    # Only the table out of order was read whole by the stage.
+    assert caplog.text.count("not in frame order") == 1
