@@ -22,6 +22,9 @@ import pyarrow.parquet as pq
 
 from pipeline.errors import BkindError
 
+CHECK_ROWS = 262_144
+"""Rows per batch when a side input is checked in batches (:func:`iter_input`)."""
+
 
 class InputError(BkindError):
     """A labels, keypoints_gt or masks_gt file does not fit its contract or its video."""
@@ -138,7 +141,7 @@ def rows_of_video(table: pa.Table, path: Path | str, what: str, video_id: str) -
 
 
 def iter_input(
-    path: Path, what: str, columns: Sequence[str] | None = None, batch_rows: int = 262_144
+    path: Path, what: str, columns: Sequence[str] | None = None, batch_rows: int = CHECK_ROWS
 ) -> Iterator[pa.Table]:
     """:func:`read_input` in row batches, file order (an empty file: one empty batch).
 

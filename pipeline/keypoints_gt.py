@@ -30,6 +30,7 @@ import pyarrow.parquet as pq
 
 from pipeline.errors import BkindError
 from pipeline.input_tables import (
+    CHECK_ROWS,
     InputError,
     VideoRows,
     batches,
@@ -123,14 +124,19 @@ class _KeypointsCheck:
         self.worst = (0.0, 0.0, 0.0, 0)  # (how far out, x, y, frame) of the farthest
 
     def _code(self, table: pa.Table, column: str) -> np.ndarray:
-        """Codes of a column's values as text, the same value the same code in every batch."""
-        encoded = pc.dictionary_encode(table.column(column).cast(pa.string())).combine_chunks()
+        """Codes of a column's values as text, the same value the same code in every batch.
+
+        An empty value is a value of its own (``None`` in messages), as it was one text value
+        when the check compared the columns as pandas strings.
+        """
+        text = table.column(column).cast(pa.string())
+        encoded = pc.dictionary_encode(text, null_encoding="encode").combine_chunks()
         known = self.codes[column]
         lut = np.array(
             [known.setdefault(str(v), len(known)) for v in encoded.dictionary.to_pylist()],
             np.int64,
         )
-        return lut[encoded.indices.to_numpy(zero_copy_only=False)] if len(lut) else lut
+        return lut[encoded.indices.to_numpy()]
 
     def add(self, table: pa.Table) -> None:
         """Check one batch of the video's rows."""
@@ -211,10 +217,6 @@ class _KeypointsCheck:
         return [msg]
 
 
-CHECK_ROWS = 262_144
-"""Rows per batch of :func:`check_keypoints`."""
-
-
 def check_keypoints(
     table: pa.Table | Iterable[pa.Table], path: Path | str, video_id: str, info: VideoInfo
 ) -> list[str]:
@@ -223,8 +225,9 @@ def check_keypoints(
     Frames and coordinates are checked over the visible points (finite x and y, and
     ``visible`` where the column exists): a rectangular table may carry rows without a point.
     ``table`` may be the whole table or its row batches in file order (a file read with
-    :func:`pipeline.input_tables.iter_input`); either is checked :data:`CHECK_ROWS` rows at
-    a time, so an hour of points does not need a frame of Python objects.
+    :func:`pipeline.input_tables.iter_input`); either is checked
+    :data:`~pipeline.input_tables.CHECK_ROWS` rows at a time, so an hour of points does not
+    need a frame of Python objects.
 
     Returns
     -------

@@ -80,3 +80,12 @@ def test_batches_and_whole_table_agree(tmp_path, monkeypatch, rows):
     assert "coordinates of another video" in got["far"][0][1]
     assert got["other"][0] == ("ok", [])
     assert "has no rows for video 'v' (file has ['w'])" in got["none"][0][1]
+
+
+def test_empty_agent_values_are_one_value_of_their_own(tmp_path):
+    table = points(n_frames=3)
+    empty = [None] * table.num_rows
+    for agents in (empty, [None, 1] * (table.num_rows // 2)):  # rows then repeat (frame, part)
+        (whole, batched) = verdict(with_column(table, "agent", agents), tmp_path, 5)
+        assert whole == batched
+        assert whole[0] == "error" and "repeated row(s), e.g. frame 0, agent None" in whole[1]
