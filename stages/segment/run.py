@@ -11,6 +11,7 @@ from array import array
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -514,20 +515,25 @@ def _tracks_table(
         heading_lag(fps),
     )
     del axis, elongation
+    # Each remaining column is gathered when its turn comes and cast at once, so only one
+    # full-precision column exists beside the table at a time.
     columns = {
-        "frame": frame,
-        "agent": agent,
-        "area": area,
-        **{k: final(tracked.shape[k]) for k in _SHAPE_INTS if k != "area"},
-        **{k: final(tracked.shape[k]) for k in _SHAPE_FLOATS},
-        "heading": heading,
-        "score": np.where(absent, 0.0, final(tracked.score)),
-        "flags": flags,
+        "frame": lambda: frame,
+        "agent": lambda: agent,
+        "area": lambda: area,
+        **{
+            k: partial(final, tracked.shape[k])
+            for k in (*_SHAPE_INTS, *_SHAPE_FLOATS)
+            if k != "area"
+        },
+        "heading": lambda: heading,
+        "score": lambda: np.where(absent, 0.0, final(tracked.score)),
+        "flags": lambda: flags,
     }
     arrays = [pa.repeat(pa.scalar(video_id, pa.string()), len(frame))]
     for f in TRACKS_SCHEMA:
         if f.name != "video_id":
-            values = columns.pop(f.name)
+            values = columns[f.name]()
             arrays.append(pa.array(values.astype(f.type.to_pandas_dtype()), f.type))
     return pa.Table.from_arrays(arrays, schema=TRACKS_SCHEMA)
 
