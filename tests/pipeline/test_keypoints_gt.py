@@ -89,3 +89,10 @@ def test_empty_agent_values_are_one_value_of_their_own(tmp_path):
         (whole, batched) = verdict(with_column(table, "agent", agents), tmp_path, 5)
         assert whole == batched
         assert whole[0] == "error" and "repeated row(s), e.g. frame 0, agent None" in whole[1]
+
+
+def test_an_empty_file_is_checked_for_its_columns(tmp_path):
+    empty = points().slice(0, 0)
+    assert verdict(empty, tmp_path, 5) == [("ok", []), ("ok", [])]
+    (whole, batched) = verdict(empty.drop_columns(["x"]), tmp_path, 5)
+    assert whole == batched and whole[0] == "error" and "has no column 'x'" in whole[1]
