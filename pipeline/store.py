@@ -249,13 +249,16 @@ def iter_tables(
     The schema is checked once, from the file's metadata, before the first batch, with the
     same errors as :func:`read_table`; ``columns`` reads only those columns (each must exist).
     Batches keep the file's row order. The file is opened and checked when this is called,
-    so a missing or off-schema file fails here, not at the first batch.
+    so a missing or off-schema file fails here, not at the first batch. Memory is a batch and
+    the row group it comes from (a file written in one row group is decoded whole): the file
+    is read without Arrow's pre-buffering, which would read several row groups ahead (307
+    against 60 MB for a 108,000-frame features table of 431 columns in 4,096-row groups).
     """
     path = Path(path)
     if not path.is_file():
         raise ArtifactError(f"{path}: artifact does not exist")
     try:
-        file = pq.ParquetFile(path)
+        file = pq.ParquetFile(path, pre_buffer=False)
         schema = file.schema_arrow
     except (pa.ArrowException, OSError) as exc:
         raise ArtifactError(f"{path}: not a readable Parquet file ({exc})") from exc
