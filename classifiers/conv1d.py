@@ -26,6 +26,9 @@ Data handling:
   standardisation), so windows never mix frames of two videos. The videos are stored once,
   concatenated with ``window`` zero rows around each, and a batch of windows is gathered
   from that array by index: memory grows with the number of frames, not ``frames x window``.
+  Prediction holds even less: one batch of frames and the rows its windows reach
+  (:meth:`Conv1DClassifier.predict_stream`, :mod:`classifiers.streaming`), so a video can be
+  predicted from its rows read in chunks.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -43,6 +46,7 @@ from torch import nn
 
 from classifiers.balance import class_weights
 from classifiers.params import Conv1DParams
+from classifiers.streaming import blocks
 from pipeline.progress import progress
 
 logger = logging.getLogger(__name__)
@@ -155,24 +159,46 @@ class Conv1DClassifier:
     history: list[dict] = field(default_factory=list)
     info: dict = field(default_factory=dict)
 
-    @torch.no_grad()
+    @property
+    def context_frames(self) -> int:
+        """Frames each side of a frame that its window reads (its last offset)."""
+        return int(self.params.offsets[-1])
+
+    def predict_stream(
+        self, chunks: Iterable[np.ndarray], device: str = "cpu", batch_size: int = 1024
+    ) -> Iterator[np.ndarray]:
+        """Per-frame probabilities of one video whose raw feature rows come in ``chunks``.
+
+        ``chunks``: the video's ``(n_i, F)`` rows in order, in pieces of any length. Yields
+        ``(k, C)`` float32 arrays, one per batch of ``batch_size`` frames from the video's
+        first frame on, in frame order: a batch is predicted once the chunks reach its
+        window's last frame, so memory holds a batch and its context, not the video. Each
+        batch is the same network input as in :meth:`predict_proba` of the whole video, so
+        the values are identical to the bit whatever the chunks; windows are filled with
+        zeros past the video's ends only.
+        """
+        self.net.to(device).eval()
+        offsets = torch.as_tensor(self.params.offsets, device=device)
+        reach = self.context_frames
+        for block in blocks(chunks, batch_size, reach):
+            data = WindowedVideos([self.normaliser.transform(block.rows)], reach, device)
+            frames = data.positions(0, np.arange(block.start, block.stop))
+            with torch.no_grad():
+                logits = self.net(data.gather(frames, offsets))
+                act = torch.sigmoid(logits) if self.params.multilabel else logits.softmax(dim=1)
+            yield act.float().cpu().numpy()
+
     def predict_proba(
         self, videos: Sequence[np.ndarray], device: str = "cpu", batch_size: int = 1024
     ) -> list[np.ndarray]:
-        """Per-frame probabilities ``(n_i, C)`` float32 for each video's raw features."""
-        self.net.to(device).eval()
-        data = WindowedVideos(
-            [self.normaliser.transform(v) for v in videos], self.params.window, device
-        )
-        offsets = torch.as_tensor(self.params.offsets, device=device)
+        """Per-frame probabilities ``(n_i, C)`` float32 for each video's raw features.
+
+        Each video is predicted on its own (:meth:`predict_stream` with the whole video as one
+        chunk), so these are the values the ``predict`` stage writes.
+        """
         out = []
-        for i in range(len(videos)):
-            pos = data.positions(i)
-            probs = []
-            for s in range(0, len(pos), batch_size):
-                logits = self.net(data.gather(pos[s : s + batch_size], offsets))
-                act = torch.sigmoid(logits) if self.params.multilabel else logits.softmax(dim=1)
-                probs.append(act.float().cpu().numpy())
+        for v in videos:
+            probs = list(self.predict_stream([v], device, batch_size))
             out.append(
                 np.concatenate(probs) if probs else np.zeros((0, self.n_classes), np.float32)
             )

@@ -19,7 +19,8 @@ features. The same edges quantise the features at prediction.
 The fitted trees are exported to plain arrays (:meth:`GBMClassifier.state`), so a saved
 classifier loads with ``torch.load(..., weights_only=True)``, needs no pickle, and predicts
 with the same code that wrote the run's predictions. Prediction computes the windowed
-features in chunks of frames, so memory does not grow with the length of a video.
+features in blocks of frames (:mod:`classifiers.streaming`), so memory does not grow with the
+length of a video, and a video can be predicted from its rows read in chunks.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from __future__ import annotations
 import logging
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -35,6 +36,7 @@ import torch
 
 from classifiers.balance import class_weights
 from classifiers.params import GBMParams
+from classifiers.streaming import blocks
 from pipeline.errors import BkindError
 
 logger = logging.getLogger(__name__)
@@ -160,21 +162,44 @@ class GBMClassifier:
         out[:, self.classes] = seen
         return out
 
+    @property
+    def context_frames(self) -> int:
+        """Frames each side of a frame that its windowed features read (the widest window)."""
+        return self.params.margin
+
+    def predict_stream(
+        self, chunks: Iterable[np.ndarray], device: str = "cpu"
+    ) -> Iterator[np.ndarray]:
+        """Per-frame probabilities of one video whose raw feature rows come in ``chunks``.
+
+        ``chunks``: the video's ``(n_i, F)`` rows in order, in pieces of any length. Yields
+        ``(k, C)`` float32 arrays, one per block of ``CHUNK`` frames from the video's first
+        frame on, in frame order, each computed from the block and :attr:`context_frames`
+        rows each side (windows are cut at the video's ends only): the same arithmetic as
+        :meth:`predict_proba` of the whole video, so the values are identical to the bit.
+        ``device`` is accepted for the same call as the 1D-conv classifier.
+        """
+        for block in blocks(self._checked(chunks), CHUNK, self.context_frames):
+            feats = window_features(block.rows, self.params.windows, slice(block.start, block.stop))
+            yield self._proba(quantise(feats, self.edges))
+
+    def _checked(self, chunks: Iterable[np.ndarray]) -> Iterator[np.ndarray]:
+        for x in chunks:
+            if x.ndim != 2 or x.shape[1] != self.n_inputs:
+                raise ValueError(f"features must be (n, {self.n_inputs}), got {x.shape}")
+            yield x
+
     def predict_proba(self, videos: Sequence[np.ndarray], device: str = "cpu") -> list[np.ndarray]:
         """Per-frame probabilities ``(n_i, C)`` float32 for each video's raw features.
 
-        ``device`` is accepted for the same call as the 1D-conv classifier; trees run on the CPU.
+        Each video is predicted on its own, in blocks of ``CHUNK`` frames
+        (:meth:`predict_stream` with the whole video as one chunk), so memory does not grow
+        with the length of a video beyond the video itself. ``device`` is accepted for the
+        same call as the 1D-conv classifier; trees run on the CPU.
         """
         out = []
         for x in videos:
-            if x.ndim != 2 or x.shape[1] != self.n_inputs:
-                raise ValueError(f"features must be (n, {self.n_inputs}), got {x.shape}")
-            parts, m = [], self.params.margin
-            for s in range(0, len(x), CHUNK):
-                e = min(s + CHUNK, len(x))
-                lo, hi = max(0, s - m), min(len(x), e + m)
-                feats = window_features(x[lo:hi], self.params.windows, slice(s - lo, e - lo))
-                parts.append(self._proba(quantise(feats, self.edges)))
+            parts = list(self.predict_stream([x]))
             out.append(
                 np.concatenate(parts) if parts else np.zeros((0, self.n_classes), np.float32)
             )

@@ -282,6 +282,7 @@ STAGE = Stage(
         "classifiers.balance",
         "classifiers.params",
         "classifiers.gbm",
+        "classifiers.streaming",
         "classifiers.validation",
         "evaluation.metrics",
         "pipeline.labels",

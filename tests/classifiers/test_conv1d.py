@@ -197,3 +197,46 @@ def test_early_stopping_applies_inside_the_budget():
     assert clf.info["stopped_by"] == "early_stop"
     assert clf.info["epoch"] == clf.info["kept_epoch"] + 1 < 29
     assert clf.info["steps"] == clf.history[-1]["steps"] < clf.info["total_steps"]
+
+
+def _whole_video(clf: Conv1DClassifier, x: np.ndarray, batch_size: int) -> np.ndarray:
+    """A whole video predicted in one zero-padded array, batch by batch from its first frame.
+
+    What ``predict_proba`` did before prediction streamed: the reference for the chunks.
+    """
+    data = WindowedVideos([clf.normaliser.transform(x)], clf.params.window)
+    offsets = torch.as_tensor(clf.params.offsets)
+    clf.net.eval()
+    with torch.no_grad():
+        return np.concatenate(
+            [
+                clf.net(data.gather(data.positions(0)[s : s + batch_size], offsets))
+                .softmax(dim=1)
+                .numpy()
+                for s in range(0, len(x), batch_size)
+            ]
+        )
+
+
+@pytest.mark.parametrize("chunk", [7, 50])
+def test_prediction_from_chunks_equals_the_whole_video_to_the_bit(chunk):
+    torch.set_num_threads(1)
+    train, (x_test, _) = _data(seed=4)
+    # window 15 at stride 2: the windows reach 14 frames, not 15
+    params = Conv1DParams(**{**SMALL.__dict__, "window": 15, "stride": 2, "epochs": 1})
+    clf = train_conv1d([x for x, _ in train], [y for _, y in train], 3, params, seed=0)
+    assert clf.context_frames == 14 == params.offsets[-1]
+    # 641 frames: the last batch of 64 is one frame, which the network computes otherwise
+    # (another kernel, other rounding): equal to the bit only with the whole video's batches
+    x = x_test[:641].copy()
+    x[300:310] = np.nan  # a gap in the frames, as classifiers.features.contiguous fills it
+    pieces = np.split(x, np.arange(chunk, len(x), chunk))
+    for batch_size in (64, 1024):  # batches smaller and larger than the video
+        whole = _whole_video(clf, x, batch_size)
+        streamed = list(clf.predict_stream(iter(pieces), batch_size=batch_size))
+        assert [len(p) for p in streamed[:-1]] == [min(batch_size, len(x))] * (len(streamed) - 1)
+        np.testing.assert_array_equal(np.concatenate(streamed), whole)  # first and last frames too
+        np.testing.assert_array_equal(clf.predict_proba([x], batch_size=batch_size)[0], whole)
+    # The context matters: chunks predicted on their own differ at their borders.
+    alone = np.concatenate([clf.predict_proba([p])[0] for p in pieces])
+    assert np.abs(alone - whole).max() > 1e-3

@@ -9,6 +9,7 @@ from classifiers.gbm import (
     CHUNK,
     GBMClassifier,
     GBMParams,
+    quantise,
     train_gbm,
     window_features,
 )
@@ -111,3 +112,59 @@ def test_bad_input_is_refused():
         train_gbm([x], [np.zeros(10, np.int64)], 3, SMALL)
     with pytest.raises(ValueError, match="class indices"):
         train_gbm([x], [np.full(10, 5)], 3, SMALL)
+
+
+def _whole_video(clf: GBMClassifier, x: np.ndarray, chunk: int, described: list) -> np.ndarray:
+    """A whole video predicted in blocks of ``chunk`` frames sliced out of it.
+
+    What ``predict_proba`` did before prediction streamed: the reference for the chunks. The
+    windowed features of each block are appended to ``described``.
+    """
+    n, m = len(x), clf.params.margin
+    parts = []
+    for s in range(0, n, chunk):
+        e = min(s + chunk, n)
+        lo, hi = max(0, s - m), min(n, e + m)
+        described.append(window_features(x[lo:hi], clf.params.windows, slice(s - lo, e - lo)))
+        parts.append(clf._proba(quantise(described[-1], clf.edges)))
+    return np.concatenate(parts)
+
+
+@pytest.mark.parametrize("chunk", [7, 50])
+def test_prediction_from_chunks_equals_the_whole_video_to_the_bit(monkeypatch, chunk):
+    import classifiers.gbm as gbm
+
+    train, (x_test, _) = _data()
+    offset = np.float32([0, 1e4, 0])  # a large value: sums started elsewhere round otherwise
+    clf = train_gbm([x + offset for x, _ in train], [y for _, y in train], 3, SMALL)
+    assert clf.context_frames == 8 == max(SMALL.windows)
+    x = x_test[:700] + offset
+    w = SMALL.windows  # the same frames' windowed features, the sums started 50 rows later:
+    assert (
+        window_features(x, w, slice(100, 700)) != window_features(x[50:], w, slice(50, 650))
+    ).any()
+    x[300:310] = np.nan  # a gap in the frames, as classifiers.features.contiguous fills it
+    pieces = np.split(x, np.arange(chunk, len(x), chunk))
+    described = []  # the windowed features predict_stream computes, block by block
+
+    def recorded(*args):
+        described.append(window_features(*args))
+        return described[-1]
+
+    monkeypatch.setattr(gbm, "window_features", recorded)
+    for block in (CHUNK, 97):  # blocks larger and smaller than the video
+        monkeypatch.setattr(gbm, "CHUNK", block)
+        expected = []
+        whole = _whole_video(clf, x, block, expected)
+        described.clear()
+        streamed = np.concatenate(list(clf.predict_stream(iter(pieces))))
+        np.testing.assert_array_equal(streamed, whole)  # first and last frames too
+        assert len(described) == len(expected)
+        for got, want in zip(described, expected, strict=True):
+            np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(clf.predict_proba([x])[0], whole)
+    # The context matters: chunks predicted on their own differ at their borders.
+    alone = np.concatenate([clf.predict_proba([p])[0] for p in pieces])
+    assert np.abs(alone - whole).max() > 1e-3
+    with pytest.raises(ValueError, match=r"features must be \(n, 3\)"):
+        list(clf.predict_stream(iter([x[:10], x[:10, :2]])))
