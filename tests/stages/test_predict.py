@@ -6,10 +6,13 @@ and heatmaps stages, toy features, the real classify, predict and evaluate stage
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 import torch
 import yaml
@@ -18,6 +21,7 @@ from bkind.project import Runner, load_project
 from classifiers.features import contiguous
 from pipeline.store import read_table
 from stages.classify import STAGE as CLASSIFY
+from stages.predict import CHUNK_FRAMES
 from stages.predict import STAGE as PREDICT
 from tests.stages import test_evaluate as te
 from tests.stages.test_classify import GBM, SMALL, TOY_FEATURES, run_stages, write_toy_project
@@ -191,4 +195,121 @@ def test_predict_refuses_features_the_classifiers_were_not_trained_on(tmp_path):
     toy = tmp_path / "toy" / "v2.parquet"  # the test video: classify does not read it
     pd.read_parquet(toy).rename(columns={"dist_ab": "dist_ac"}).to_parquet(toy)
     with pytest.raises(ValueError, match=r"v2\.parquet: feature columns differ from the ones"):
+        run_stages(path, [TOY_FEATURES, CLASSIFY, PREDICT])
+
+
+def _predict_tables(work: Path) -> dict[str, pa.Table]:
+    return {p.stem: pq.read_table(p) for p in sorted((work / "predict").glob("*.parquet"))}
+
+
+def _gaps(toy: Path) -> None:
+    """The test video's features lose their first 3 frames, 10 inside and the last 2."""
+    df = pd.read_parquet(toy / "v2.parquet")
+    f = df.frame
+    df[(f >= 3) & ~f.between(100, 109) & (f < f.max() - 1)].to_parquet(toy / "v2.parquet")
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {**SMALL, "epochs": 1, "window": 15, "stride": 2},  # windows reach 14 frames
+        {**GBM, "gbm_iterations": 5, "gbm_windows": [3, 20]},
+    ],
+)
+def test_predict_in_chunks_writes_the_table_of_one_chunk(tmp_path, monkeypatch, settings):
+    """Features read 7 or 50 frames at a time give the same table, to the bit, as all at once.
+
+    The classifiers' blocks (conv1d batches of 37 frames, gbm blocks of 64) are smaller than
+    the videos; the test video has a gap and starts at frame 3.
+    """
+    import classifiers.gbm as gbm
+    import stages.predict as predict
+
+    torch.set_num_threads(1)
+    monkeypatch.setattr(gbm, "CHUNK", 64)
+    path = write_toy_project(tmp_path, n=300, classify=settings)
+    data = yaml.safe_load(path.read_text())
+    data["stages"]["predict"] = {"batch_size": 37}
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    _gaps(tmp_path / "toy")
+    work = tmp_path / "work"
+    monkeypatch.setattr(predict, "CHUNK_FRAMES", 10**6)
+    run_stages(path, [TOY_FEATURES, CLASSIFY, PREDICT])
+    whole = _predict_tables(work)
+    assert whole["v2"].num_rows == 2 * 285
+    for chunk in (7, 50):
+        monkeypatch.setattr(predict, "CHUNK_FRAMES", chunk)
+        shutil.rmtree(work / "predict")
+        stages = [TOY_FEATURES, CLASSIFY, PREDICT]
+        ran = Runner(load_project(path, stages=stages), stages=stages, check_inputs=False).run()
+        assert [m["stage"] for m in ran] == ["predict"] * 3
+        tables = _predict_tables(work)
+        assert tables.keys() == whole.keys()
+        for vid, table in tables.items():
+            assert table.schema.equals(whole[vid].schema, check_metadata=True)
+            assert table.equals(whole[vid]), (chunk, vid)
+
+
+def test_predict_reads_only_the_frames_and_trained_columns_in_chunks(tmp_path, monkeypatch, caplog):
+    """Never the whole features table: its frame column, then per seed the trained columns."""
+    from pipeline.stage import StageContext
+
+    torch.set_num_threads(1)
+    path = write_toy_project(
+        tmp_path, n=200, classify={**SMALL, "epochs": 1, "features": ["speed"]}
+    )
+    _gaps(tmp_path / "toy")
+    run_stages(path, [TOY_FEATURES, CLASSIFY])
+    reads = []
+    iter_table, read_table = StageContext.iter_table, StageContext.read_table
+
+    def spy_iter(self, stage, artifact="", video_id=None, columns=None, batch_rows=65_536):
+        reads.append((video_id, columns, batch_rows))
+        return iter_table(self, stage, artifact, video_id, columns, batch_rows)
+
+    def spy_read(self, stage, artifact="", video_id=None):
+        assert stage != "features", "predict read a whole features table"
+        return read_table(self, stage, artifact, video_id)
+
+    monkeypatch.setattr(StageContext, "iter_table", spy_iter)
+    monkeypatch.setattr(StageContext, "read_table", spy_read)
+    with caplog.at_level("WARNING", logger="classifiers.features"):
+        run_stages(path, [TOY_FEATURES, CLASSIFY, PREDICT])
+    trained = ["frame", "speed_a", "speed_b"]
+    for vid in ("v0", "v1", "v2"):
+        assert [r for r in reads if r[0] == vid] == [
+            (vid, ["frame"], CHUNK_FRAMES),
+            (vid, trained, CHUNK_FRAMES),  # seed 1
+            (vid, trained, CHUNK_FRAMES),  # seed 2
+        ]
+    # the gap warning of classifiers.features.contiguous, naming the file, once
+    warned = [r.getMessage() for r in caplog.records if "missing from the features" in r.message]
+    source = tmp_path / "work" / "features" / "v2.parquet"
+    assert warned == [f"{source}: 10 frames missing from the features; treated as NaN"]
+    table = pd.read_parquet(tmp_path / "work" / "predict" / "v2.parquet")
+    assert table.seed.tolist() == [1] * 185 + [2] * 185  # seed by seed, frames in order
+    assert table.frame.tolist()[:3] == [3, 4, 5] and table.frame.iloc[184] == 197
+
+
+def test_predict_of_a_table_out_of_frame_order_and_with_duplicates(tmp_path):
+    """Out of order: predicted as the sorted table (read whole); duplicates: an error naming it."""
+    torch.set_num_threads(1)
+    path = write_toy_project(
+        tmp_path, splits=("train", "train", "test", "test"), n=200, classify={**SMALL, "epochs": 1}
+    )
+    toy = tmp_path / "toy"
+    _gaps(toy)
+    df = pd.read_parquet(toy / "v2.parquet")
+    df.sample(frac=1.0, random_state=0).to_parquet(toy / "v3.parquet")  # v2 shuffled
+    run_stages(path, [TOY_FEATURES, CLASSIFY, PREDICT])
+    tables = _predict_tables(tmp_path / "work")
+    assert tables["v3"].drop(["video_id"]).equals(tables["v2"].drop(["video_id"]))
+    pd.concat([df, df.iloc[[50]]]).sort_values("frame").to_parquet(toy / "v3.parquet")
+    features = tmp_path / "work" / "features" / "v3.manifest.json"
+    features.unlink()  # the stand-in features stage copies the toy table again
+    with pytest.raises(ValueError, match=r"v3\.parquet: duplicate frame numbers in the features"):
+        run_stages(path, [TOY_FEATURES, CLASSIFY, PREDICT])
+    pd.concat([df, df.iloc[[50]]]).to_parquet(toy / "v3.parquet")  # and out of order
+    features.unlink()
+    with pytest.raises(ValueError, match=r"v3\.parquet: duplicate frame numbers in the features"):
         run_stages(path, [TOY_FEATURES, CLASSIFY, PREDICT])
