@@ -102,6 +102,11 @@ def main(argv: list[str] | None = None) -> int:
     other exception, which is a bug: its traceback is shown, then one line that says so; 130
     interrupted; 141 the reader of the output went away (``bkind status P.yaml | head -1``).
     """
+    # Arrow's default allocator (mimalloc in the wheels) keeps what a stage frees: writing an
+    # hour of label maps (36 MB) grew the process by 143 MB against 37 MB with the system
+    # allocator, so memory grew with the video. Read once, when pyarrow is first imported;
+    # a user's own setting wins.
+    os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

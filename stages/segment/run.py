@@ -7,7 +7,6 @@ import math
 import os
 import tempfile
 import time
-from array import array
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -252,7 +251,7 @@ def segment_video(
     try:
         frames = iter_frames(source, stop=stop, gray=True, on_mismatch=config.frame_count_check)
         frames = progress(prefetch(frames), desc=f"segment {video_id}", total=n_hint)
-        tracked = _track(frames, path, n_agents, model, config, spool, sheet, skip, keep)
+        tracked = _track(frames, path, n_agents, model, config, spool, sheet, skip, keep, n_hint)
         spool.close()
         t_pass = time.perf_counter()
         _check_detections(tracked, path, n_agents, model, config)
@@ -301,71 +300,110 @@ _SHAPE_FLOATS = ("cx", "cy", "angle", "major", "minor")
 class _Tracked:
     """What the tracking pass found, per frame and provisional slot (before relinking).
 
-    Kept in typed arrays, frame after frame and slot after slot (a few dozen bytes per agent
-    and frame, not Python objects), so an hour of video costs megabytes, not a gigabyte.
+    Kept in typed (frames, slots) arrays (a few dozen bytes per agent and frame, not Python
+    objects), allocated once for the probed frame count: grown by appending, the arrays of
+    an hour of video left the freed blocks of every reallocation in the heap (45 MB where the
+    values are 24 MB). The pages of an array count only once written, so the unused tail of a
+    generous estimate costs nothing; a video longer than its probe grows them by half again.
     """
 
-    def __init__(self, n_agents: int):
+    def __init__(self, n_agents: int, capacity: int):
         self.n_agents = n_agents
+        self.n_frames = 0
+        self._capacity = max(1, capacity)
+
+        def slots(dtype) -> np.ndarray:
+            return np.empty((self._capacity, n_agents), dtype)
+
         # Int32 and float32 where only the tracks table (int32, float32) reads a value; float64
         # where the relinker or the heading computes with it, so the outputs stay the same.
-        self.shape = {k: array("i") for k in _SHAPE_INTS} | {k: array("d") for k in _SHAPE_FLOATS}
-        self.score, self.flags = array("f"), array("i")
-        self.present = array("b")
+        self.shape = {k: slots(np.int32) for k in _SHAPE_INTS} | {
+            k: slots(np.float64) for k in _SHAPE_FLOATS
+        }
+        self.score, self.flags = slots(np.float32), slots(np.int32)
+        self.present = slots(bool)
         # The body core's ellipse (angle, major, minor) where one was measured, else NaN.
-        self.axis = (array("d"), array("d"), array("d"))
-        self.has_axis = array("b")
-        self.bright = array("d")  # the relinker's appearance cue, with area and length
-        self.groups = array("i")  # shared merged blob, else -1
-        self.detected = array("i")  # blobs per frame, vs the agent count
-        self.untracked = array("q")  # foreground where no agent is
+        self.axis = (slots(np.float64), slots(np.float64), slots(np.float64))
+        self.has_axis = slots(bool)
+        self.bright = slots(np.float64)  # the relinker's appearance cue, with area and length
+        self.groups = slots(np.int32)  # shared merged blob, else -1
+        self._detected = np.empty(self._capacity, np.int32)  # blobs per frame, vs agent count
+        self._untracked = np.empty(self._capacity, np.int64)  # foreground where no agent is
 
     @property
-    def n_frames(self) -> int:
-        return len(self.detected)
+    def detected(self) -> np.ndarray:
+        return self._detected[: self.n_frames]
+
+    @property
+    def untracked(self) -> np.ndarray:
+        return self._untracked[: self.n_frames]
+
+    def _grow(self) -> None:
+        self._capacity += self._capacity // 2 + 1
+
+        def grown(a: np.ndarray) -> np.ndarray:
+            out = np.empty((self._capacity, *a.shape[1:]), a.dtype)
+            out[: self.n_frames] = a[: self.n_frames]
+            return out
+
+        self.shape = {k: grown(v) for k, v in self.shape.items()}
+        self.score, self.flags, self.present = map(grown, (self.score, self.flags, self.present))
+        self.axis = tuple(map(grown, self.axis))
+        self.has_axis, self.bright, self.groups = map(
+            grown, (self.has_axis, self.bright, self.groups)
+        )
+        self._detected, self._untracked = grown(self._detected), grown(self._untracked)
 
     def add(
-        self, obs: list[Observation], gray: np.ndarray, fore, heading_axis: str
+        self, obs: list[Observation], n_blobs: int, gray: np.ndarray, fore, heading_axis: str
     ) -> list[tuple[int, int, int, np.ndarray]]:
-        """Record one frame's observations; return their ``(slot, x0, y0, mask)`` placements."""
+        """Record the next frame's observations; return their ``(slot, x0, y0, mask)`` placements.
+
+        ``n_blobs``: how many blobs the frame had; its untracked area is set by the caller
+        (:meth:`set_untracked`) once the placements are known.
+        """
+        if self.n_frames == self._capacity:
+            self._grow()
+        t = self.n_frames
+        self.n_frames += 1
+        self._detected[t] = n_blobs
         placed = []  # (slot, x0, y0, mask), painted in slot order by the spool
-        for slot, o in enumerate(obs, start=1):
+        for s, o in enumerate(obs):
             seg = o.segment
             if seg is None:
                 shape, axis, score, bright = ABSENT_SHAPE, None, 0.0, math.nan
             else:
                 y1, x1 = seg.y0 + seg.mask.shape[0], seg.x0 + seg.mask.shape[1]
-                placed.append((slot, seg.x0, seg.y0, seg.mask))
+                placed.append((s + 1, seg.x0, seg.y0, seg.mask))
                 shape, axis = segment_shape(seg, fore, heading_axis)
                 score = math.exp(-o.cost)
                 bright = float(gray[seg.y0 : y1, seg.x0 : x1][seg.mask].mean())
             for k, column in self.shape.items():
-                column.append(getattr(shape, k))
-            self.score.append(score)
-            self.flags.append(o.flags)
-            self.present.append(seg is not None)
-            self.has_axis.append(axis is not None)
+                column[t, s] = getattr(shape, k)
+            self.score[t, s] = score
+            self.flags[t, s] = o.flags
+            self.present[t, s] = seg is not None
+            self.has_axis[t, s] = axis is not None
             for column, v in zip(self.axis, ("angle", "major", "minor"), strict=True):
-                column.append(math.nan if axis is None else getattr(axis, v))
-            self.bright.append(bright)
-            self.groups.append(o.group if seg is not None else -1)
+                column[t, s] = math.nan if axis is None else getattr(axis, v)
+            self.bright[t, s] = bright
+            self.groups[t, s] = o.group if seg is not None else -1
         return placed
 
-    def column(self, values: array) -> np.ndarray:
-        """One per-slot column as a (frames, slots) array."""
-        return np.frombuffer(values, values.typecode).reshape(-1, self.n_agents)
+    def set_untracked(self, area: int) -> None:
+        """The foreground area of the last frame where no agent is."""
+        self._untracked[self.n_frames - 1] = area
+
+    def column(self, values: np.ndarray) -> np.ndarray:
+        """One per-slot column as a (frames, slots) array (a view)."""
+        return values[: self.n_frames]
 
     def features(self) -> np.ndarray:
         """The relinker's cues (area, brightness, length), (frames, slots, 3), NaN where absent."""
-        cues = np.stack(
-            [
-                self.column(self.shape["area"]).astype(float),
-                self.column(self.bright),
-                self.column(self.shape["major"]),
-            ],
-            axis=-1,
-        )
-        cues[self.column(self.present) == 0] = math.nan
+        cues = np.empty((self.n_frames, self.n_agents, 3))
+        for i, values in enumerate((self.shape["area"], self.bright, self.shape["major"])):
+            cues[:, :, i] = self.column(values)  # no temporary copy of each cue
+        cues[~self.column(self.present)] = math.nan
         return cues
 
 
@@ -379,11 +417,13 @@ def _track(
     sheet: ContactSheet,
     skip: int,
     keep: int | None,
+    n_hint: int,
 ) -> _Tracked:
     """Segment and track every frame in provisional slots (:class:`Tracker`).
 
     The masks of the frames in range (``skip <= i < skip + keep``; the others are context
-    frames) go to ``spool`` and are offered to the contact ``sheet``.
+    frames) go to ``spool`` and are offered to the contact ``sheet``. ``n_hint``: the frames
+    expected (the probe's count), for which the arrays are allocated.
     """
     tracker = Tracker(
         n_agents,
@@ -397,17 +437,16 @@ def _track(
         split=config.split,
         split_thin=config.split_thin,
     )
-    tracked = _Tracked(n_agents)
+    tracked = _Tracked(n_agents, n_hint)
     expected = 0
     for i, gray in frames:
         if i != expected:
             raise SegmentError(f"{path}: frame {i} arrived after frame {expected - 1}")
         expected += 1
         blobs, fore = model.detect(gray)
-        tracked.detected.append(len(blobs))
         obs = tracker.update(i, blobs, gray)
-        placed = tracked.add(obs, gray, fore, config.heading_axis)
-        tracked.untracked.append(untracked_area(blobs, placed))
+        placed = tracked.add(obs, len(blobs), gray, fore, config.heading_axis)
+        tracked.set_untracked(untracked_area(blobs, placed))
         if i >= skip and (keep is None or i < skip + keep):  # context frames: no masks
             spool.add(i, placed)
             flags = [o.flags | (ABSENT if o.segment is None else 0) for o in obs]
@@ -442,10 +481,10 @@ def _relink(
             np.zeros((tracked.n_frames, n_agents), bool),
         )
     return relink(
-        tracked.column(tracked.shape["cx"]).copy(),
-        tracked.column(tracked.shape["cy"]).copy(),
+        tracked.column(tracked.shape["cx"]),  # relink copies what it swaps
+        tracked.column(tracked.shape["cy"]),
         tracked.features(),
-        tracked.column(tracked.groups).astype(int),
+        tracked.column(tracked.groups),
         math.sqrt(model.animal_area),
         margin=config.relink_margin,
     )
@@ -478,15 +517,15 @@ def _tracks_table(
     cast to the table's types at once, so an hour of video needs no per-row objects and no
     second copy of every measurement. ``doubtful`` (F, N, provisional slots) adds the
     ``UNCERTAIN`` flag: the relinker's episodes that no cue decided; a swap frame ``RELINKED``.
+    ``tracked``'s shape columns are used up (removed as they are gathered).
     """
     n_frames, n_agents = mapping.shape
     # source[t, f]: the provisional slot whose values go to final slot f in frame t.
     source = np.empty_like(mapping)
     np.put_along_axis(source, mapping, np.broadcast_to(np.arange(n_agents), mapping.shape), 1)
 
-    def final(values: array | np.ndarray) -> np.ndarray:
-        column = tracked.column(values) if isinstance(values, array) else values
-        return np.take_along_axis(column, source, axis=1).ravel()
+    def final(values: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(tracked.column(values), source, axis=1).ravel()
 
     frame = np.repeat(np.arange(n_frames, dtype=np.int64), n_agents)
     agent = np.tile(np.arange(1, n_agents + 1, dtype=np.int64), n_frames)
@@ -515,14 +554,16 @@ def _tracks_table(
         heading_lag(fps),
     )
     del axis, elongation
-    # Each remaining column is gathered when its turn comes and cast at once, so only one
-    # full-precision column exists beside the table at a time.
+    # Each remaining column is gathered when its turn comes and cast at once, and the tracking
+    # pass's array it came from is let go, so only one full-precision column exists beside
+    # the table at a time and the table replaces the arrays instead of adding to them.
+    tracked.shape.pop("area")
     columns = {
         "frame": lambda: frame,
         "agent": lambda: agent,
         "area": lambda: area,
         **{
-            k: partial(final, tracked.shape[k])
+            k: partial(lambda name: final(tracked.shape.pop(name)), k)
             for k in (*_SHAPE_INTS, *_SHAPE_FLOATS)
             if k != "area"
         },

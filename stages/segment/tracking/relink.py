@@ -75,7 +75,7 @@ def relink(
     doubtful = np.zeros((n_frames, n), bool)
     if n < 2 or n_frames == 0:
         return mapping, [], doubtful
-    cx, cy, features = cx.copy(), cy.copy(), features.copy()
+    cx, cy = cx.copy(), cy.copy()  # swapped in place below; the caller's stay as they were
     alone = groups < 0
     present = ~np.isnan(cx)
     # Motion over the drift lag: frames in which nothing moves (animals at rest, a held frame)
@@ -88,7 +88,7 @@ def relink(
     use_features = bool(informative.any())
     if not use_features:
         log.info("relink: no feature tells the animals apart; motion only, short episodes")
-    features = features[:, :, informative]
+    features = features[:, :, informative]  # a copy (boolean index), swapped in place below
     scale = scale[informative]
     episodes = _episodes(groups)
     swaps: list[tuple[int, tuple[int, ...]]] = []
