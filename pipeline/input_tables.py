@@ -2,16 +2,20 @@
 
 A project's side inputs (:mod:`pipeline.labels`, :mod:`pipeline.keypoints_gt`, the masks_gt of
 :mod:`pipeline.inputs`) are Parquet tables that a user or an importer writes. Their validators
-read them with :func:`read_input`, require columns with :func:`require_columns`, take the
-rows of one video with :func:`rows_of_video`, read frame numbers and coordinates with
-:func:`integer_column` and :func:`number_column`, and check frame numbers against the video
-with :func:`check_frame_range`. Every error is an :class:`InputError` that names the file,
-the table (``what``: ``labels``, ``keypoints_gt``, ``masks_gt``), the video, the column and the
-numbers.
+read them in row batches with :func:`iter_input` (or slice a table in memory with
+:func:`batches`), require columns with :func:`require_columns`, take the rows of one video
+with :class:`VideoRows`, read frame numbers and coordinates with :class:`ColumnCheck`, find
+repeated rows with :class:`RepeatedRows` and check frame numbers against the video with
+:class:`FrameRange` (:func:`check_frame_range`). What they keep does not grow with the video
+(but for a bit per point and the rows of a table that does not fit it), and every verdict is
+the whole table's, whatever the batch size. Every error is an :class:`InputError` that names
+the file, the table (``what``: ``labels``, ``keypoints_gt``, ``masks_gt``), the video, the
+column and the numbers.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
@@ -59,40 +63,77 @@ def _type_name(t: pa.DataType) -> str:
     return "text" if pa.types.is_string(t) or pa.types.is_large_string(t) else str(t)
 
 
-def _numeric_column(
-    table: pa.Table, column: str, path: Path | str, what: str, holds: str
-) -> pa.ChunkedArray:
-    """``column`` when it holds integers or floats; an error names its type and a value."""
-    col = table.column(column)
-    if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
-        example = next((v for v in col.to_pylist() if v is not None), None)
-        raise InputError(
-            f"{path}: {what} column {column!r} holds {_type_name(col.type)} values "
-            f"(e.g. {example!r}); it must hold {holds}"
-        )
-    return col
+class ColumnCheck:
+    """The check of one numeric column over a table's row batches, as on the whole column.
+
+    :meth:`values` gives a batch's values, or None once the column has a problem; the problem
+    is raised by :meth:`finish`, after every batch, so that the message is the whole column's
+    (every empty value counted, the first non-integer value in file order) and a later batch's
+    problem of this column still comes before the problems of the columns checked after it.
+    ``integer``: the column holds frame numbers (no empty values, integer values), else pixels.
+    """
+
+    def __init__(self, column: str, path: Path | str, what: str, integer: bool):
+        self.column, self.path, self.what, self.integer = column, path, what, integer
+        self.wrong_type: str | None = None  # the column's type when it is not numeric
+        self.example: object = None  # its first value that is not empty
+        self.empty = 0
+        self.fraction: np.generic | None = None  # the first non-integer value
+
+    def values(self, table: pa.Table) -> np.ndarray | None:
+        """The batch's values (int64 or float64; nulls as NaN), None once there is a problem."""
+        col = table.column(self.column)
+        if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
+            self.wrong_type = _type_name(col.type)
+            if self.example is None:
+                self.example = next((v for v in col.to_pylist() if v is not None), None)
+            return None
+        if not self.integer:
+            return col.to_numpy(zero_copy_only=False).astype(np.float64)
+        self.empty += col.null_count
+        if self.empty:
+            return None
+        values = col.to_numpy(zero_copy_only=False)
+        if pa.types.is_floating(col.type) and self.fraction is None:
+            bad = ~np.isfinite(values) | (np.mod(values, 1) != 0)
+            if bad.any():
+                self.fraction = values[bad][0]
+        return None if self.fraction is not None else values.astype(np.int64)
+
+    def finish(self) -> None:
+        """An error for the column's problem, if it had one."""
+        where = f"{self.path}: {self.what} column {self.column!r}"
+        if self.wrong_type is not None:
+            holds = "integer frame numbers" if self.integer else "numbers (pixels)"
+            raise InputError(
+                f"{where} holds {self.wrong_type} values (e.g. {self.example!r}); "
+                f"it must hold {holds}"
+            )
+        if self.empty:
+            raise InputError(f"{where} has {self.empty} empty value(s)")
+        if self.fraction is not None:
+            raise InputError(
+                f"{where} holds a non-integer value {self.fraction!r}; "
+                "it must hold integer frame numbers"
+            )
+
+
+def _column(table: pa.Table, column: str, path: Path | str, what: str, integer: bool) -> np.ndarray:
+    check = ColumnCheck(column, path, what, integer)
+    values = check.values(table)
+    check.finish()
+    assert values is not None  # finish raised otherwise
+    return values
 
 
 def integer_column(table: pa.Table, column: str, path: Path | str, what: str) -> np.ndarray:
     """The integer values of ``column``; an error names a non-integer type or value."""
-    col = _numeric_column(table, column, path, what, "integer frame numbers")
-    if col.null_count:
-        raise InputError(f"{path}: {what} column {column!r} has {col.null_count} empty value(s)")
-    values = col.to_numpy(zero_copy_only=False)
-    if pa.types.is_floating(col.type):
-        bad = ~np.isfinite(values) | (np.mod(values, 1) != 0)
-        if bad.any():
-            raise InputError(
-                f"{path}: {what} column {column!r} holds a non-integer value "
-                f"{values[bad][0]!r}; it must hold integer frame numbers"
-            )
-    return values.astype(np.int64)
+    return _column(table, column, path, what, integer=True)
 
 
 def number_column(table: pa.Table, column: str, path: Path | str, what: str) -> np.ndarray:
     """The values of a numeric column as float64 (nulls as NaN)."""
-    col = _numeric_column(table, column, path, what, "numbers (pixels)")
-    return col.to_numpy(zero_copy_only=False).astype(np.float64)
+    return _column(table, column, path, what, integer=False)
 
 
 class VideoRows:
@@ -199,3 +240,87 @@ def check_frame_range(
     if hi - (n_frames - 1) > overhang_tolerance(n_frames):
         raise InputError(msg + " (another video's or the whole file's frame numbers?)")
     return [msg + "; they are ignored"]
+
+
+class FrameRange:
+    """What :func:`check_frame_range` needs of a table's frame numbers, batch by batch.
+
+    The lowest and highest frame and the distinct frames past the video's end, not every
+    frame: the check of an hour of rows keeps a few numbers (and, for a table of another
+    video, its frames past this one's end).
+    """
+
+    def __init__(self, n_frames: int):
+        self.n_frames = n_frames
+        self.lo, self.hi = math.inf, -math.inf
+        self.beyond = np.zeros(0, np.int64)
+
+    def add(self, frames: np.ndarray) -> None:
+        """Take one batch's frame numbers."""
+        if not len(frames):
+            return
+        self.lo, self.hi = min(self.lo, int(frames.min())), max(self.hi, int(frames.max()))
+        if self.n_frames > 0:
+            self.beyond = np.union1d(self.beyond, frames[frames >= self.n_frames])
+
+    def check(self, path: Path | str, what: str, video_id: str) -> list[str]:
+        """:func:`check_frame_range` on the frames taken."""
+        if self.lo > self.hi:
+            return []
+        frames = np.concatenate([np.array([self.lo, self.hi], np.int64), self.beyond])
+        return check_frame_range(frames, self.n_frames, path, what, video_id)
+
+
+GRID_PAIRS = 64
+"""The (agent, keypoint) pairs, in order of appearance, whose frames :class:`RepeatedRows`
+tracks in a bitmap; rows of further pairs are tracked by their keys."""
+
+
+class RepeatedRows:
+    """Which rows of a table repeat an earlier row's (frame, pair), over its batches in any order.
+
+    A bit per frame and pair (one bit a point of a rectangular keypoints table) for the frames
+    a valid table has (0 to the video's end plus :func:`overhang_tolerance`) and the first
+    :data:`GRID_PAIRS` pairs; the rows of other frames or pairs (a table of another video, or
+    one no importer writes) by their 64-bit keys. Neither needs the rows to come in frame
+    order, so an unsorted table gets the same verdict as a sorted one. ``n_frames`` <= 0 (an
+    unknown frame count): every row by its key.
+    """
+
+    def __init__(self, n_frames: int):
+        self.span = n_frames + overhang_tolerance(n_frames) + 1 if n_frames > 0 else 0
+        self.rows: dict[int, int] = {}  # pair -> its row of the bitmap
+        self.seen = np.zeros((0, (self.span + 7) // 8), np.uint8)
+        self.keys = np.zeros(0, np.int64)  # the others' keys, sorted
+
+    def _rows(self, pairs: np.ndarray) -> np.ndarray:
+        """The bitmap row of each pair (-1: tracked by key); new pairs get rows."""
+        uniq, inverse = np.unique(pairs, return_inverse=True)
+        for p in uniq.tolist():
+            if p not in self.rows and len(self.rows) < GRID_PAIRS:
+                self.rows[p] = len(self.rows)
+        if len(self.rows) > len(self.seen):
+            grow = np.zeros((len(self.rows) - len(self.seen), self.seen.shape[1]), np.uint8)
+            self.seen = np.concatenate([self.seen, grow])
+        return np.array([self.rows.get(p, -1) for p in uniq.tolist()], np.int64)[inverse]
+
+    def add(self, frames: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+        """Mark one batch's rows seen; True where a row repeats an earlier row's (frame, pair).
+
+        ``pairs`` are non-negative and below 2**32 (the key is ``frame << 32 | pair``).
+        """
+        keys = (frames << 32) | pairs
+        # In the batch: every row after the first of its key (np.unique's index is the first).
+        repeat = np.ones(len(keys), bool)
+        repeat[np.unique(keys, return_index=True)[1]] = False
+        row = self._rows(pairs)
+        on = (row >= 0) & (frames >= 0) & (frames < self.span)
+        f, r = frames[on], row[on]
+        byte, bit = f >> 3, np.left_shift(1, f & 7).astype(np.uint8)
+        repeat[on] |= (self.seen[r, byte] & bit) != 0
+        np.bitwise_or.at(self.seen, (r, byte), bit)
+        off = keys[~on]
+        if len(off):
+            repeat[~on] |= np.isin(off, self.keys)
+            self.keys = np.union1d(self.keys, off)
+        return repeat

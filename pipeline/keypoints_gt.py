@@ -17,7 +17,6 @@ point). Everything that reads or checks such a table goes through this module:
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -31,12 +30,12 @@ import pyarrow.parquet as pq
 from pipeline.errors import BkindError
 from pipeline.input_tables import (
     CHECK_ROWS,
+    ColumnCheck,
+    FrameRange,
     InputError,
+    RepeatedRows,
     VideoRows,
     batches,
-    check_frame_range,
-    integer_column,
-    number_column,
     require_columns,
 )
 from pipeline.store import TableSpec
@@ -107,19 +106,27 @@ def read_keypoints_gt(path: Path, video_id: str) -> pd.DataFrame:
 class _KeypointsCheck:
     """What :func:`check_keypoints` accumulates over a table's row batches.
 
-    Kept per row: one int64 key of (frame, agent, keypoint), for the repeated-row check,
-    which needs the whole file (8 bytes a point: about 14 MB for an hour of two animals with
-    eight keypoints). Everything else is running counts, extremes and the frames past the
-    video's end, so the check's memory does not grow with the video otherwise.
+    Running counts, extremes, the frames past the video's end and a bit per point for the
+    repeated-row check (:class:`~pipeline.input_tables.RepeatedRows`), so the check's memory
+    hardly grows with the video. A column's problem is raised after the last batch
+    (:class:`~pipeline.input_tables.ColumnCheck`), so the verdict does not depend on the
+    batch size.
     """
 
     def __init__(self, path: Path | str, video_id: str, info: VideoInfo):
         self.path, self.video_id, self.info = path, video_id, info
+        what = "keypoints_gt"
+        self.columns = {
+            "frame": ColumnCheck("frame", path, what, integer=True),
+            "x": ColumnCheck("x", path, what, integer=False),
+            "y": ColumnCheck("y", path, what, integer=False),
+        }
         self.codes: dict[str, dict[str, int]] = {"agent": {}, "keypoint": {}}
-        self.keys: list[np.ndarray] = []
+        self.repeats = RepeatedRows(info.n_frames)
+        self.repeated = 0
+        self.first_repeat = 0  # the key of the first repeated row in file order
         self.rows = self.visible = 0
-        self.lo, self.hi = math.inf, -math.inf  # visible frames
-        self.beyond = np.zeros(0, np.int64)  # visible frames past the video's end
+        self.frames = FrameRange(info.n_frames)  # of the visible points
         self.outside = 0  # visible points outside the frame
         self.worst = (0.0, 0.0, 0.0, 0)  # (how far out, x, y, frame) of the farthest
 
@@ -129,24 +136,28 @@ class _KeypointsCheck:
         An empty value is a value of its own (``None`` in messages), as it was one text value
         when the check compared the columns as pandas strings.
         """
-        text = table.column(column).cast(pa.string())
-        encoded = pc.dictionary_encode(text, null_encoding="encode").combine_chunks()
+        # Encoded first, then only the few distinct values cast to text; values with the same
+        # text get the same code through ``known``.
+        values = table.column(column)
+        encoded = pc.dictionary_encode(values, null_encoding="encode").combine_chunks()
         known = self.codes[column]
-        lut = np.array(
-            [known.setdefault(str(v), len(known)) for v in encoded.dictionary.to_pylist()],
-            np.int64,
-        )
+        text = encoded.dictionary.cast(pa.string()).to_pylist()
+        lut = np.array([known.setdefault(str(v), len(known)) for v in text], np.int64)
         return lut[encoded.indices.to_numpy()]
 
     def add(self, table: pa.Table) -> None:
         """Check one batch of the video's rows."""
-        what = "keypoints_gt"
-        frames = integer_column(table, "frame", self.path, what)
-        x = number_column(table, "x", self.path, what)
-        y = number_column(table, "y", self.path, what)
-        # frame, agent, keypoint in one integer (up to 65,536 agents and keypoint names).
-        agent, keypoint = self._code(table, "agent"), self._code(table, "keypoint")
-        self.keys.append((frames << 32) | (agent << 16) | keypoint)
+        frames, x, y = (c.values(table) for c in self.columns.values())
+        if frames is None or x is None or y is None:
+            return  # a column's problem, which result() raises
+        # (agent, keypoint) in one integer (up to 65,536 agent and keypoint names).
+        pairs = (self._code(table, "agent") << 16) | self._code(table, "keypoint")
+        repeat = self.repeats.add(frames, pairs)
+        if repeat.any():
+            if not self.repeated:
+                i = int(np.argmax(repeat))
+                self.first_repeat = (int(frames[i]) << 32) | int(pairs[i])
+            self.repeated += int(repeat.sum())
         self.rows += len(frames)
         seen = np.isfinite(x) & np.isfinite(y)
         if "visible" in table.schema.names:
@@ -156,9 +167,7 @@ class _KeypointsCheck:
         if not len(frames):
             return
         self.visible += len(frames)
-        self.lo, self.hi = min(self.lo, int(frames.min())), max(self.hi, int(frames.max()))
-        past = frames[frames >= self.info.n_frames] if self.info.n_frames > 0 else frames[:0]
-        self.beyond = np.union1d(self.beyond, past)
+        self.frames.add(frames)
         w, h = self.info.width, self.info.height
         # Pixels outside the frame; up to one pixel is the slack of pixel-centre conventions.
         px_x, px_y = np.maximum(-x, x - w), np.maximum(-y, y - h)
@@ -169,35 +178,23 @@ class _KeypointsCheck:
             self.worst = (float(out[i]), float(x[i]), float(y[i]), int(frames[i]))
 
     def result(self) -> list[str]:
-        """Raise for a repeated row or points well outside; the warnings otherwise."""
+        """Raise for a column's problem, a repeated row or points well outside; else warnings."""
+        for column in self.columns.values():
+            column.finish()
         self._check_repeats()
         if self.rows and not self.visible:
             log.warning(
                 "%s: keypoints_gt of video %r has no visible point", self.path, self.video_id
             )
-        if not self.visible:
-            return []
-        # check_frame_range needs the extremes and the frames past the end, not every frame.
-        frames = np.concatenate([np.array([self.lo, self.hi], np.int64), self.beyond])
-        what = "keypoints_gt"
-        warnings = check_frame_range(frames, self.info.n_frames, self.path, what, self.video_id)
-        return warnings + self._point_range()
+        return self.frames.check(self.path, "keypoints_gt", self.video_id) + self._point_range()
 
     def _check_repeats(self) -> None:
-        key = np.concatenate(self.keys) if self.keys else np.zeros(0, np.int64)
-        self.keys = []
-        # A stable sort keeps equal keys in file order, so each repeat is the later row;
-        # cheaper than np.unique(return_index=True), which needs several copies of the keys.
-        order = np.argsort(key, kind="stable")
-        key.sort()
-        later = order[1:][key[1:] == key[:-1]]
-        if not len(later):
+        if not self.repeated:
             return
-        first = int(later.min())  # the first repeated row in file order
-        k = int(key[np.flatnonzero(order == first)[0]])
+        k = self.first_repeat
         names = {c: {v: n for n, v in m.items()} for c, m in self.codes.items()}
         raise InputError(
-            f"{self.path}: keypoints_gt of video {self.video_id!r} has {len(later)} "
+            f"{self.path}: keypoints_gt of video {self.video_id!r} has {self.repeated} "
             f"repeated row(s), e.g. frame {k >> 32}, agent {names['agent'][(k >> 16) & 0xFFFF]}, "
             f"keypoint {names['keypoint'][k & 0xFFFF]!r}"
         )

@@ -6,7 +6,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import pipeline.keypoints_gt as kgt
-from pipeline.input_tables import InputError, iter_input
+from pipeline.input_tables import GRID_PAIRS, InputError, iter_input
 from pipeline.video import VideoInfo
 
 INFO = VideoInfo(path="v.mp4", n_frames=50, fps=30.0, width=64, height=48)
@@ -96,3 +96,67 @@ def test_an_empty_file_is_checked_for_its_columns(tmp_path):
     assert verdict(empty, tmp_path, 5) == [("ok", []), ("ok", [])]
     (whole, batched) = verdict(empty.drop_columns(["x"]), tmp_path, 5)
     assert whole == batched and whole[0] == "error" and "has no column 'x'" in whole[1]
+
+
+def repeats_message(table):
+    """The repeated-row error a whole-table check gives: every row whose (frame, agent,
+    keypoint) an earlier row has, counted, and the first of them in file order named."""
+    seen, count, first = set(), 0, None
+    rows = zip(*(table.column(c).to_pylist() for c in ("frame", "agent", "keypoint")), strict=True)
+    for frame, agent, part in rows:
+        key = (frame, str(agent), str(part))
+        if key in seen:
+            count += 1
+            first = first or key
+        seen.add(key)
+    frame, agent, part = first
+    return f"has {count} repeated row(s), e.g. frame {frame}, agent {agent}, keypoint {part!r}"
+
+
+def take(table, rows):
+    return table.take(pa.array(rows))
+
+
+@pytest.mark.parametrize("rows", [3, 7, 1000])
+def test_repeated_rows_in_any_order_and_across_batches(tmp_path, monkeypatch, rows):
+    monkeypatch.setattr(kgt, "CHECK_ROWS", rows)
+    good = points(n_frames=10)  # 40 rows, 4 a frame
+    n = good.num_rows
+    cases = {
+        # frame-ordered; row 7 (the first of the 7-row batches' second batch) repeats row 6
+        "boundary": take(good, [*range(7), 6, *range(8, n)]),
+        # the order breaks after frame 5: frames 2..3 again (8 repeats), and row 3 repeats row 1
+        "break": take(good, [0, 1, 2, 1, *range(4, 24), *range(8, 16), *range(24, n)]),
+        "unsorted": take(good, list(np.random.default_rng(1).permutation([*range(n), 5, 17, 5]))),
+        # frames off the video (the keys path), and more agent x keypoint pairs than the bitmap
+        "negative": with_column(take(good, [*range(n), 0]), "frame", [-1] * (n + 1)),
+        "pairs": points(n_frames=2, agents=range(1, 11), parts=[f"p{i}" for i in range(8)]),
+    }
+    pairs = cases["pairs"]
+    cases["pairs"] = take(pairs, [*range(pairs.num_rows), 3, pairs.num_rows - 1])
+    assert GRID_PAIRS < 80  # the "pairs" case has 80
+    for name, table in cases.items():
+        (whole, batched) = verdict(table, tmp_path, rows)
+        assert whole == batched, name
+        assert whole[0] == "error" and whole[1].endswith(repeats_message(table)), name
+    assert repeats_message(cases["boundary"]).startswith("has 1 repeated row(s), e.g. frame 1,")
+    assert repeats_message(cases["break"]).startswith("has 9 repeated row(s), e.g. frame 0,")
+
+
+@pytest.mark.parametrize("rows", [3, 7, 1000])
+def test_a_column_problem_is_the_whole_columns(tmp_path, monkeypatch, rows):
+    """Empty frame numbers are counted over every batch, and come before a text x column
+    whichever batch they are in, as when the table is checked whole."""
+    monkeypatch.setattr(kgt, "CHECK_ROWS", rows)
+    good = points(n_frames=10)
+    frames = good.column("frame").to_pylist()
+    frames[1] = frames[20] = frames[39] = None
+    empty = with_column(good, "frame", frames)
+    text = pa.array([str(v) for v in good.column("x").to_pylist()])
+    text_x = empty.set_column(empty.schema.get_field_index("x"), "x", text)
+    error = (
+        "error",
+        f"{tmp_path / 'kp.parquet'}: keypoints_gt column 'frame' has 3 empty value(s)",
+    )
+    for table in (empty, text_x):
+        assert verdict(table, tmp_path, rows) == [error, error]
