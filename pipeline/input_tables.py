@@ -39,16 +39,6 @@ def overhang_tolerance(n_frames: int) -> int:
     return max(2, n_frames // 100)
 
 
-def read_input(path: Path, what: str, columns: Sequence[str] | None = None) -> pa.Table:
-    """The Parquet table at ``path`` (only ``columns``, if given); an error if it cannot be read."""
-    if not path.is_file():
-        raise InputError(f"{path}: {what} file does not exist")
-    try:
-        return pq.read_table(path, columns=list(columns) if columns else None)
-    except (pa.ArrowException, OSError) as exc:
-        raise InputError(f"{path}: {what} is not a readable Parquet file ({exc})") from exc
-
-
 def require_columns(table: pa.Table, path: Path | str, what: str, columns: Sequence[str]) -> None:
     """An error naming the columns of ``columns`` that ``table`` lacks, if any."""
     missing = [c for c in columns if c not in table.schema.names]
@@ -118,26 +108,8 @@ class ColumnCheck:
             )
 
 
-def _column(table: pa.Table, column: str, path: Path | str, what: str, integer: bool) -> np.ndarray:
-    check = ColumnCheck(column, path, what, integer)
-    values = check.values(table)
-    check.finish()
-    assert values is not None  # finish raised otherwise
-    return values
-
-
-def integer_column(table: pa.Table, column: str, path: Path | str, what: str) -> np.ndarray:
-    """The integer values of ``column``; an error names a non-integer type or value."""
-    return _column(table, column, path, what, integer=True)
-
-
-def number_column(table: pa.Table, column: str, path: Path | str, what: str) -> np.ndarray:
-    """The values of a numeric column as float64 (nulls as NaN)."""
-    return _column(table, column, path, what, integer=False)
-
-
 class VideoRows:
-    """The rows of one video in a table read batch by batch (see :func:`rows_of_video`).
+    """The rows of one video in a table read batch by batch.
 
     :meth:`rows` filters each batch; :meth:`finish` raises when the table had rows but none of
     the video (a mislabelled entry, not "no labels").
@@ -173,18 +145,12 @@ class VideoRows:
             )
 
 
-def rows_of_video(table: pa.Table, path: Path | str, what: str, video_id: str) -> pa.Table:
-    """The rows of ``video_id`` when the table has a ``video_id`` column (else all of them)."""
-    videos = VideoRows(path, what, video_id)
-    table = videos.rows(table)
-    videos.finish()
-    return table
-
-
 def iter_input(
     path: Path, what: str, columns: Sequence[str] | None = None, batch_rows: int = CHECK_ROWS
 ) -> Iterator[pa.Table]:
-    """:func:`read_input` in row batches, file order (an empty file: one empty batch).
+    """The Parquet table at ``path`` (only ``columns``, if given) in row batches, file order.
+
+    An empty file gives one empty batch.
 
     The file is opened when this is called, so a missing or unreadable file fails here.
     """

@@ -31,13 +31,14 @@ import pyarrow.parquet as pq
 from pipeline.config import Project, VideoSpec
 from pipeline.errors import BkindError
 from pipeline.input_tables import (
+    CHECK_ROWS,
+    ColumnCheck,
+    FrameRange,
     InputError,
-    check_frame_range,
-    integer_column,
+    RepeatedRows,
+    VideoRows,
     iter_input,
-    read_input,
     require_columns,
-    rows_of_video,
 )
 from pipeline.keypoints_gt import check_keypoints
 from pipeline.labels import check_labels
@@ -49,7 +50,8 @@ log = logging.getLogger(__name__)
 def check_masks(path: Path, video_id: str, info: VideoInfo) -> list[str]:
     """Check a masks_gt file (the segment masks contract) against its video.
 
-    Only the frame and size columns are read (the label maps are not decoded).
+    Only the frame and size columns are read (the label maps are not decoded), in batches of
+    :data:`~pipeline.input_tables.CHECK_ROWS` rows, with the verdict of the whole table.
 
     Raises
     ------
@@ -62,30 +64,43 @@ def check_masks(path: Path, video_id: str, info: VideoInfo) -> list[str]:
     if path.is_file() and "labels_png" not in names:
         raise InputError(f"{path}: masks_gt lacks column 'labels_png'")
     cols = [c for c in ("video_id", "frame", "height", "width") if c in names]
-    table = read_input(path, what, cols or None)
-    require_columns(table, path, what, ("frame", "height", "width"))
-    table = rows_of_video(table, path, what, video_id)
-    frames = integer_column(table, "frame", path, what)
-    uniq, counts = np.unique(frames, return_counts=True)
-    if (counts > 1).any():
+    videos = VideoRows(path, what, video_id)
+    frame, height, width = (ColumnCheck(c, path, what, True) for c in ("frame", "height", "width"))
+    repeats = RepeatedRows(info.n_frames)
+    frames = FrameRange(info.n_frames)
+    twice: int | None = None  # the lowest repeated frame
+    off: str | None = None  # the first frame of another size
+    for part in iter_input(path, what, cols or None, CHECK_ROWS):
+        require_columns(part, path, what, ("frame", "height", "width"))
+        part = videos.rows(part)
+        f = frame.values(part)
+        if f is None:
+            continue  # frame.finish() raises
+        repeat = repeats.add(f, np.zeros(len(f), np.int64))
+        if repeat.any():
+            low = int(f[repeat].min())
+            twice = low if twice is None else min(twice, low)
+        frames.add(f)
+        # Every batch's sizes, also once a frame of another size is found: an empty height
+        # of a later batch is the error to report.
+        h, w = height.values(part), width.values(part)
+        if h is None or w is None or off is not None:
+            continue
+        wrong = (h != info.height) | (w != info.width)
+        if wrong.any():
+            i = int(np.argmax(wrong))
+            off = f"frame {int(f[i])} is {int(w[i])}x{int(h[i])}"
+    videos.finish()
+    frame.finish()
+    if twice is not None:
+        raise InputError(f"{path}: masks_gt of video {video_id!r} has frame {twice} twice")
+    height.finish()
+    width.finish()
+    if off is not None:
         raise InputError(
-            f"{path}: masks_gt of video {video_id!r} has frame {int(uniq[counts > 1][0])} twice"
+            f"{path}: masks_gt of video {video_id!r}: {off}, the video is {info.width}x{info.height}"
         )
-    hw = np.stack(
-        [
-            integer_column(table, "height", path, what),
-            integer_column(table, "width", path, what),
-        ],
-        axis=1,
-    )
-    off = (hw[:, 0] != info.height) | (hw[:, 1] != info.width)
-    if off.any():
-        i = int(np.argmax(off))
-        raise InputError(
-            f"{path}: masks_gt of video {video_id!r}: frame {int(frames[i])} is "
-            f"{int(hw[i, 1])}x{int(hw[i, 0])}, the video is {info.width}x{info.height}"
-        )
-    return check_frame_range(frames, info.n_frames, path, what, video_id)
+    return frames.check(path, what, video_id)
 
 
 def check_video(video: VideoSpec, open_video: bool = False) -> list[str]:
@@ -101,7 +116,8 @@ def check_video(video: VideoSpec, open_video: bool = False) -> list[str]:
     info = probe(video.source, video.fps)
     warnings: list[str] = []
     if video.labels is not None:
-        warnings += check_labels(read_input(video.labels, "labels"), video.labels, video.id, info)
+        table = iter_input(video.labels, "labels")
+        warnings += check_labels(table, video.labels, video.id, info)
     if video.keypoints_gt is not None:
         table = iter_input(video.keypoints_gt, "keypoints_gt")
         warnings += check_keypoints(table, video.keypoints_gt, video.id, info)

@@ -28,11 +28,13 @@ import pyarrow as pa
 
 from pipeline.errors import BkindError
 from pipeline.input_tables import (
+    CHECK_ROWS,
+    ColumnCheck,
+    FrameRange,
     InputError,
-    check_frame_range,
-    integer_column,
+    VideoRows,
+    batches,
     require_columns,
-    rows_of_video,
 )
 from pipeline.store import TableSpec, read_table
 
@@ -71,10 +73,16 @@ def labels_table(video_id: str, frames: np.ndarray, behaviors: Sequence[str]) ->
     )
 
 
-def check_labels(table: pa.Table, path: Path | str, video_id: str, info: VideoInfo) -> list[str]:
+def check_labels(
+    table: pa.Table | Iterable[pa.Table], path: Path | str, video_id: str, info: VideoInfo
+) -> list[str]:
     """Check a labels table (contract: video_id, frame, behavior) against its video.
 
     ``path`` names the table's source in messages (a file, or what an import reads).
+    ``table`` may be the whole table or its row batches in file order (a file read with
+    :func:`pipeline.input_tables.iter_input`); either is checked
+    :data:`~pipeline.input_tables.CHECK_ROWS` rows at a time with the verdict of the whole
+    table, keeping the extremes of the frames rather than every frame.
 
     Returns
     -------
@@ -88,12 +96,23 @@ def check_labels(table: pa.Table, path: Path | str, video_id: str, info: VideoIn
         the video, a negative frame, or frames well past the video's end.
     """
     what = "labels"
-    require_columns(table, path, what, ("frame", "behavior"))
-    table = rows_of_video(table, path, what, video_id)
-    frames = integer_column(table, "frame", path, what)
-    if table.column("behavior").null_count:
+    videos = VideoRows(path, what, video_id)
+    frame = ColumnCheck("frame", path, what, integer=True)
+    frames = FrameRange(info.n_frames)
+    empty_behaviour = False
+    for part in batches(table, CHECK_ROWS):
+        require_columns(part, path, what, ("frame", "behavior"))
+        part = videos.rows(part)
+        # Also an empty batch: a text frame column is an error in a file without rows too.
+        values = frame.values(part)
+        if values is not None:
+            frames.add(values)
+        empty_behaviour |= part.column("behavior").null_count > 0
+    videos.finish()
+    frame.finish()
+    if empty_behaviour:
         raise InputError(f"{path}: labels column 'behavior' has empty values")
-    return check_frame_range(frames, info.n_frames, path, what, video_id)
+    return frames.check(path, what, video_id)
 
 
 def read_labels(video: VideoSpec) -> pd.DataFrame | None:
