@@ -26,8 +26,13 @@ import pyarrow.parquet as pq
 
 from pipeline.errors import BkindError
 
-CHECK_ROWS = 262_144
-"""Rows per batch when a side input is checked in batches (:func:`iter_input`)."""
+CHECK_ROWS = 8_192
+"""Rows per batch when a side input is checked in batches (:func:`iter_input`).
+
+Small: a batch's decoded columns and the check's arrays of it are what the check's peak
+grows by, and Arrow's allocator keeps the larger blocks of big batches (the whole input
+check's peak on an hour of video over 3,000 frames': 63 MB with 262,144 rows, 11 MB with
+8,192), at about the same speed."""
 
 
 class InputError(BkindError):
@@ -168,7 +173,9 @@ def _input_batches(
 ) -> Iterator[pa.Table]:
     empty = True
     try:
-        for batch in file.iter_batches(batch_size=batch_rows, columns=columns):
+        # One thread: the columns decoded in parallel cost each thread's allocator blocks
+        # (18 MB more on an hour of video, 5 MB on 3,000 frames) for a small part of the time.
+        for batch in file.iter_batches(batch_size=batch_rows, columns=columns, use_threads=False):
             empty = False
             yield pa.Table.from_batches([batch])
     except (pa.ArrowException, OSError) as exc:
