@@ -244,9 +244,10 @@ class FrameRange:
         return check_frame_range(frames, self.n_frames, path, what, video_id)
 
 
-GRID_PAIRS = 64
+GRID_PAIRS = 1_024
 """The (agent, keypoint) pairs, in order of appearance, whose frames :class:`RepeatedRows`
-tracks in a bitmap; rows of further pairs are tracked by their keys."""
+tracks in a bitmap (a row of it, 14 KB for an hour at 30 fps, for each pair seen); rows of
+further pairs, as of a table whose keypoint names are not a fixed set, by their keys."""
 
 
 class RepeatedRows:

@@ -5,8 +5,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+import pipeline.input_tables as input_tables
 import pipeline.keypoints_gt as kgt
-from pipeline.input_tables import GRID_PAIRS, InputError, iter_input
+from pipeline.input_tables import InputError, iter_input
 from pipeline.video import VideoInfo
 
 INFO = VideoInfo(path="v.mp4", n_frames=50, fps=30.0, width=64, height=48)
@@ -134,7 +135,7 @@ def test_repeated_rows_in_any_order_and_across_batches(tmp_path, monkeypatch, ro
     }
     pairs = cases["pairs"]
     cases["pairs"] = take(pairs, [*range(pairs.num_rows), 3, pairs.num_rows - 1])
-    assert GRID_PAIRS < 80  # the "pairs" case has 80
+    monkeypatch.setattr(input_tables, "GRID_PAIRS", 32)  # the "pairs" case has 80
     for name, table in cases.items():
         (whole, batched) = verdict(table, tmp_path, rows)
         assert whole == batched, name
