@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline.config import Project, VideoSpec
@@ -60,7 +61,12 @@ def check_masks(path: Path, video_id: str, info: VideoInfo) -> list[str]:
         the video's, or frames well past the video's end.
     """
     what = "masks_gt"
-    names = pq.read_schema(path).names if path.is_file() else []
+    names = []
+    if path.is_file():
+        try:
+            names = pq.read_schema(path).names
+        except (pa.ArrowException, OSError) as exc:
+            raise InputError(f"{path}: {what} is not a readable Parquet file ({exc})") from exc
     if path.is_file() and "labels_png" not in names:
         raise InputError(f"{path}: masks_gt lacks column 'labels_png'")
     cols = [c for c in ("video_id", "frame", "height", "width") if c in names]

@@ -114,6 +114,12 @@ def masks(root: Path, height: int = SIZE, width: int = SIZE) -> str:
     return project(root, [{"id": "v", "path": "v", "split": "train", "masks_gt": "masks.parquet"}])
 
 
+def not_parquet(project_file: str, path: Path) -> str:
+    """``project_file``, with ``path`` overwritten by text that is not Parquet."""
+    path.write_text("frame,height,width\n0,32,32\n")
+    return project_file
+
+
 def sleap_file(root: Path, n_frames: int, nodes=("head", "tail")) -> Path:
     """A SLEAP analysis HDF5 (two tracks), points inside a SIZE x SIZE frame."""
     from tests.pipeline.formats.conftest import write_sleap_analysis
@@ -338,6 +344,11 @@ CASES = [
         "masks-of-another-frame-size",
         lambda r: ["check", masks(r, height=64, width=48)],
         r"masks\.parquet: masks_gt of video 'v': frame 0 is 48x64, the video is 32x32",
+    ),
+    Case(
+        "masks-not-parquet",
+        lambda r: ["check", not_parquet(masks(r), r / "masks.parquet")],
+        r"masks\.parquet: masks_gt is not a readable Parquet file",
     ),
     Case(
         "sleap-import-longer-than-the-video",
