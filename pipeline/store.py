@@ -214,13 +214,26 @@ def conform(table: pa.Table | Any, spec: TableSpec) -> pa.Table:
         return table  # check_schema then names the offending column
 
 
+ROW_GROUP_ROWS = 65_536
+"""Rows per row group of an artifact (:func:`write_table`, :class:`TableWriter`)."""
+
+ROW_GROUP_BYTES = 4 * 2**20
+"""...or fewer, once the gathered rows hold this many bytes (label maps of large frames): the
+writer holds up to twice this while it gathers and concatenates a group."""
+
+
 def write_table(path: str | Path, table: pa.Table | Any, spec: TableSpec) -> Path:
     """Check ``table`` against ``spec`` and write it to ``path`` atomically."""
     path = Path(path)
     table = conform(table, spec)
     check_schema(table, spec, path)
+    # Row groups as TableWriter makes them: a reader of a few frames at a time (a stage that
+    # streams) decodes a whole row group, and pyarrow's default is a million rows.
+    rows = ROW_GROUP_ROWS
+    if table.nbytes > ROW_GROUP_BYTES:
+        rows = min(rows, max(1, table.num_rows * ROW_GROUP_BYTES // table.nbytes))
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp)
+        pq.write_table(table, tmp, row_group_size=rows)
     return path
 
 
@@ -281,14 +294,6 @@ def _batches(
         raise ArtifactError(f"{path}: not a readable Parquet file ({exc})") from exc
 
 
-ROW_GROUP_ROWS = 65_536
-"""Rows per row group that :class:`TableWriter` gathers before writing one."""
-
-ROW_GROUP_BYTES = 4 * 2**20
-"""...or fewer, once the gathered rows hold this many bytes (label maps of large frames): the
-writer holds up to twice this while it gathers and concatenates a group."""
-
-
 class TableWriter:
     """Write a Parquet artifact in row groups (bounded memory), committed atomically on close.
 
@@ -335,7 +340,10 @@ class TableWriter:
 
     def _flush(self) -> None:
         if self._pending:
-            self._writer.write_table(pa.concat_tables(self._pending))
+            # One large batch is split too (a row group per row_group_rows).
+            self._writer.write_table(
+                pa.concat_tables(self._pending), row_group_size=self.row_group_rows
+            )
         self._pending, self._pending_rows, self._pending_bytes = [], 0, 0
 
     def __enter__(self) -> TableWriter:

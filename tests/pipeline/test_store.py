@@ -4,6 +4,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from pipeline import store
 from pipeline.store import (
     ArtifactError,
     HashCache,
@@ -133,3 +134,17 @@ def test_hash_cache_fast_path_and_change(tmp_path):
     f.write_bytes(b"b" * 1000)
     os.utime(f, ns=(1, 1))
     assert HashCache(tmp_path / "cache.json").hash(f) != h1
+
+
+def test_write_table_splits_a_large_table_into_row_groups(tmp_path, monkeypatch):
+    """A whole table is written in row groups too, so a streaming reader decodes one at a time."""
+    path = tmp_path / "t.parquet"
+    monkeypatch.setattr(store, "ROW_GROUP_ROWS", 4)
+    write_table(path, table(10), SPEC)
+    meta = pq.ParquetFile(path).metadata
+    assert [meta.row_group(i).num_rows for i in range(meta.num_row_groups)] == [4, 4, 2]
+    monkeypatch.setattr(store, "ROW_GROUP_ROWS", 65_536)
+    monkeypatch.setattr(store, "ROW_GROUP_BYTES", 1)  # the byte cap: one row a group
+    write_table(path, table(3), SPEC)
+    assert pq.ParquetFile(path).metadata.num_row_groups == 3
+    assert read_table(path, SPEC).column("frame").to_pylist() == [0, 1, 2]
