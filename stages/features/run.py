@@ -3,7 +3,8 @@
 The video is worked in chunks of :data:`CHUNK_FRAMES` frames (see
 :class:`stages.features.compute.ChunkedFeatures`), so memory does not grow with its length:
 the heatmaps and tracks tables are read in batches, in frame order, and the features are
-written a row group per chunk. Both tables are written in frame order by the stages that make
+written as each chunk is done (:class:`pipeline.store.TableWriter` gathers them into row
+groups). Both tables are written in frame order by the stages that make
 them; a table that is not (written by hand, say) is read whole instead, with a warning, and
 gives the same features. The ground-truth keypoints (``source: gt``) are read whole.
 """
@@ -30,8 +31,12 @@ from stages.features.compute import Chunk, ChunkedFeatures, KeypointSeries, Trac
 
 log = logging.getLogger(__name__)
 
-CHUNK_FRAMES = 4096
-"""Frames of features computed and written at a time (the output does not depend on it)."""
+CHUNK_FRAMES = 2048
+"""Frames of features computed and written at a time (the output does not depend on it).
+
+Its working set is what the stage's memory grows by up to the first full chunk: on an hour of
+video (benchmarks/long_video.py's, 431 features) the stage peaked at 234 MB with 4,096 frames,
+217 MB with 2,048, 212 MB with 1,024, at 5.3, 5.5 and 6.5 s."""
 
 BATCH_ROWS = 65_536
 """Rows of the heatmaps and tracks tables read at a time."""
