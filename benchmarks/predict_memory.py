@@ -59,9 +59,8 @@ def toy_features(ctx) -> None:
     df["video_id"] = ctx.video.id
     table = pa.Table.from_pandas(df, preserve_index=False)
     rows = ctx.config.row_group or table.num_rows
-    with ctx.table_writer("") as writer:
-        for s in range(0, table.num_rows, rows):
-            writer.write(table.slice(s, rows))
+    with ctx.table_writer("", row_group_rows=rows) as writer:
+        writer.write(table)
 
 
 def _stages():
