@@ -86,7 +86,9 @@ higher: it is the smallest round number that keeps every schedule the project me
 tests whole, so their figures stand: the demo's conv1d project (1800 train frames, batch 128:
 15 steps an epoch x 8 epochs = 120 steps per seed) and the longest test schedule (300 steps:
 12 epochs x 25). At the load above it is 35% of the six-video schedule, 42-55 minutes for
-five seeds (16-22 with one torch thread). For fewer steps on a CPU, set ``steps``."""
+five seeds (16-22 with one torch thread); on the same machine with nothing else running
+(2026-12-18 19:34 UTC) the five seeds took 614 s, 121-123 s a seed, and the whole ``bkind run``
+853 s. For fewer steps on a CPU, set ``steps``."""
 
 STOP_ORDER = ("minutes", "early_stop", "steps", "schedule")
 """What can stop a seed's training, the most telling first: the stage's ``stopped_by`` is the
