@@ -1,3 +1,4 @@
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -130,3 +131,19 @@ def test_a_missing_gpu_and_bad_torchrun_variables_are_user_errors(toy_project, m
     monkeypatch.setenv("WORLD_SIZE", "two")
     with pytest.raises(BkindError, match="RANK/LOCAL_RANK/WORLD_SIZE are not integers"):
         dist_info()
+
+
+def test_bkind_makes_arrow_use_the_system_allocator(tmp_path):
+    """Set before pyarrow is imported (mimalloc, its default, kept what stages freed)."""
+    code = (
+        "from bkind.cli import main\n"
+        "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+        "import pyarrow\nprint(pyarrow.default_memory_pool().backend_name)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "ARROW_DEFAULT_MEMORY_POOL"}
+    env["PYTHONPATH"] = str(REPO)
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-1] == "system"
