@@ -62,13 +62,13 @@ def check_masks(path: Path, video_id: str, info: VideoInfo) -> list[str]:
     """
     what = "masks_gt"
     names = []
-    if path.is_file():
+    if path.is_file():  # a missing file is iter_input's error
         try:
             names = pq.read_schema(path).names
         except (pa.ArrowException, OSError) as exc:
             raise InputError(f"{path}: {what} is not a readable Parquet file ({exc})") from exc
-    if path.is_file() and "labels_png" not in names:
-        raise InputError(f"{path}: masks_gt lacks column 'labels_png'")
+        if "labels_png" not in names:
+            raise InputError(f"{path}: masks_gt lacks column 'labels_png'")
     cols = [c for c in ("video_id", "frame", "height", "width") if c in names]
     videos = VideoRows(path, what, video_id)
     frame, height, width = (ColumnCheck(c, path, what, True) for c in ("frame", "height", "width"))
