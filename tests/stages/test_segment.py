@@ -448,3 +448,29 @@ def test_background_order_statistics_match_numpy():
     expect = bg.copy()
     expect[use] = np.round(np.nanmedian(vals[:, use], axis=0)).astype(np.uint8)
     assert use.any() and np.array_equal(out, expect)
+
+
+def test_tracking_arrays_grow_past_the_probed_frame_count():
+    """A video longer than its probe (or of unknown length) keeps every frame's values."""
+    from stages.segment.run import _Tracked
+    from stages.segment.tracking.tracker import Observation
+
+    def filled(capacity: int) -> _Tracked:
+        tracked = _Tracked(2, capacity)
+        for t in range(7):
+            obs = [Observation(None, flags=t, group=t), Observation(None, flags=10 + t)]
+            assert tracked.add(obs, t, np.zeros((4, 4), np.uint8), None, "auto") == []
+            tracked.set_untracked(3 * t)
+        return tracked
+
+    grown, roomy = filled(0), filled(100)
+    assert grown.n_frames == roomy.n_frames == 7
+    assert grown.column(grown.flags).tolist() == [[t, 10 + t] for t in range(7)]
+    assert grown.detected.tolist() == list(range(7))
+    assert grown.untracked.tolist() == [3 * t for t in range(7)]
+    for name in ("flags", "groups", "present", "has_axis", "score"):
+        a, b = grown.column(getattr(grown, name)), roomy.column(getattr(roomy, name))
+        assert a.tolist() == b.tolist(), name
+    for k in grown.shape:
+        np.testing.assert_array_equal(grown.column(grown.shape[k]), roomy.column(roomy.shape[k]))
+    np.testing.assert_array_equal(grown.features(), roomy.features())
