@@ -16,12 +16,14 @@ Usage::
     nice -n 10 .venv/bin/python benchmarks/long_video.py [--frames 108000] [--short 3000]
 
 Writes the videos and work folders under ``--workdir`` (default ``runs/long_video``) and the
-table to ``benchmarks/results/long_video.md``.
+table to ``benchmarks/results/long_video.md``. ``--stages segment features`` re-runs those
+stages alone on that work folder (after a change to them) and keeps the others' figures.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -36,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.machine import cpu_name  # noqa: E402
 from pipeline.project_file import write_project_file  # noqa: E402
+from pipeline.store import atomic_write_json  # noqa: E402
 
 #: CPU-sized settings: training at a fixed small budget (it does not grow with the video).
 STAGES = {
@@ -62,7 +65,7 @@ with open(sys.argv[1], "w") as fh:
 def run_stage(project: Path, stage: str, log: Path) -> tuple[float, float]:
     """Run one stage in its own process; its wall seconds and peak resident memory (MB)."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    cmd = [sys.executable, "-m", "bkind", "-q", "run", str(project), "--stage", stage]
+    cmd = [sys.executable, "-m", "bkind", "-q", "run", str(project), "--stage", stage, "--force"]
     result = log.with_suffix(".peak")
     t0 = time.perf_counter()
     with open(log, "ab") as fh:
@@ -148,6 +151,13 @@ def main() -> None:
     parser.add_argument("--size", default="96x96", help="frame size WxH (default 96x96)")
     parser.add_argument("--workdir", type=Path, default=ROOT / "runs" / "long_video")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/long_video.md")
+    parser.add_argument(
+        "--stages",
+        nargs="+",
+        metavar="STAGE",
+        help="re-run only these stages (forced) on the outputs of an earlier run in --workdir; "
+        "the other stages' figures are that run's (results.json)",
+    )
     args = parser.parse_args()
 
     from stages import STAGES as PRODUCT
@@ -163,13 +173,21 @@ def main() -> None:
         )  # fmt: skip
         print(f"synth: {2 * args.short} frames in {time.perf_counter() - t0:.0f} s")
     projects = write_projects(data, args.frames)
-    results: dict[str, dict[str, tuple[float, float]]] = {}
+    saved = data / "results.json"
+    if args.stages:
+        if not saved.is_file():
+            raise SystemExit(f"--stages needs an earlier full run in {data} ({saved.name})")
+        results = json.loads(saved.read_text())
+    else:
+        results = {"short": {}, "long": {}}
     for name in ("short", "long"):
-        results[name] = {}
         for st in PRODUCT:
+            if args.stages and st.name not in args.stages:
+                continue
             seconds, mb = run_stage(projects[name], st.name, data / f"{name}.log")
             results[name][st.name] = (seconds, mb)
             print(f"{name:>5} {st.name:<10} {seconds:8.1f} s {mb:8.0f} MB", flush=True)
+            atomic_write_json(saved, results)
 
     frames = {"short": 2 * args.short, "long": args.short + args.frames}
     lines = [
