@@ -83,23 +83,23 @@ def segment(
     """Run the background segmenter on ``video`` (``agents`` slots) into ``out_dir``."""
     from pipeline.masks import MASKS_SCHEMA
     from pipeline.store import TableSpec, TableWriter
-    from stages.segment import SegmentConfig
+    from stages.segment import TRACKS_SCHEMA, SegmentConfig
     from stages.segment.run import segment_video
 
     out_dir.mkdir(parents=True, exist_ok=True)
     masks = out_dir / f"{video.stem}.masks.parquet"
+    tracks = out_dir / f"{video.stem}.tracks.parquet"
     info = segment_video(
         video,
         video.stem,
         agents,
         SegmentConfig(**settings),
         lambda: TableWriter(masks, TableSpec(MASKS_SCHEMA)),
+        lambda: TableWriter(tracks, TableSpec(TRACKS_SCHEMA)),
         out_dir,
         stop=stop,
     )
-    info["tracks"].to_pandas().to_parquet(out_dir / f"{video.stem}.tracks.parquet")
     info["masks"] = str(masks)
-    del info["tracks"]
     return info
 
 

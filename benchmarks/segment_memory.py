@@ -9,7 +9,7 @@ video. The input check and the imports are what ``start`` of the first phase sho
 
 Usage::
 
-    .venv/bin/python benchmarks/segment_memory.py PROJECT.yaml VIDEO_ID
+    .venv/bin/python benchmarks/segment_memory.py PROJECT.yaml VIDEO_ID [--trim]
 
 Arrow's allocator is chosen by ``ARROW_DEFAULT_MEMORY_POOL`` before pyarrow is imported, as
 the ``bkind`` command does (``system`` unless set). Prints a Markdown table.
@@ -18,6 +18,8 @@ the ``bkind`` command does (``system`` unless set). Prints a Markdown table.
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import functools
 import os
 import resource
@@ -34,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 import stages.segment.run as segment_run  # noqa: E402
 from bkind.cli import main as bkind_main  # noqa: E402
 
-PHASES = ("fit_model", "_track", "_check_detections", "_relink", "_write_masks", "_tracks_table")
+PHASES = ("fit_model", "_track", "_check_detections", "_relink", "_write_masks", "_write_tracks")
 
 
 def _rss_mb() -> float:
@@ -60,13 +62,20 @@ class _Sampler:
         return now
 
 
-def _wrap(name: str, sampler: _Sampler, rows: list[tuple]) -> None:
+def _trim() -> None:
+    """Hand the C heap's free memory back to the system (glibc's ``malloc_trim``)."""
+    ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim(0)
+
+
+def _wrap(name: str, sampler: _Sampler, rows: list[tuple], trim: bool) -> None:
     fn = getattr(segment_run, name)
 
     @functools.wraps(fn)
     def timed(*args, **kwargs):
         start, t0 = sampler.reset(), time.perf_counter()
         out = fn(*args, **kwargs)
+        if trim:
+            _trim()
         end = _rss_mb()
         rows.append((name, start, max(sampler.peak, end), end, time.perf_counter() - t0))
         return out
@@ -78,10 +87,15 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("project", type=Path)
     parser.add_argument("video", help="video id")
+    parser.add_argument(
+        "--trim",
+        action="store_true",
+        help="malloc_trim after each phase (glibc): what is live, not what the heap keeps",
+    )
     args = parser.parse_args()
     sampler, rows = _Sampler(), []
     for name in PHASES:
-        _wrap(name, sampler, rows)
+        _wrap(name, sampler, rows, args.trim)
     argv = ["-q", "run", str(args.project), "--stage", "segment", "--video", args.video]
     code = bkind_main([*argv, "--force"])
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

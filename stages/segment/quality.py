@@ -81,6 +81,10 @@ def _area_drift(area: np.ndarray, alone: np.ndarray, part: int) -> float:
     return max(medians) / min(medians)
 
 
+QUALITY_COLUMNS = ("frame", "agent", "flags", "cx", "cy", "area")
+"""The columns of the tracks table that :func:`quality_table` reads."""
+
+
 def quality_table(
     video_id: str,
     tracks: pa.Table,
@@ -96,7 +100,8 @@ def quality_table(
     video_id
         Id written into every row.
     tracks
-        The video's tracks table (:data:`stages.segment.TRACKS_SCHEMA`), frames from 0.
+        The video's tracks table (:data:`stages.segment.TRACKS_SCHEMA`), frames from 0; only
+        its :data:`QUALITY_COLUMNS` are read.
     n_agents
         Agent slots.
     fps

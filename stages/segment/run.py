@@ -10,7 +10,6 @@ import time
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from functools import partial
 from pathlib import Path
 
 import cv2
@@ -28,16 +27,16 @@ from pipeline.masks import (
 )
 from pipeline.progress import progress
 from pipeline.stage import StageContext
-from pipeline.store import atomic_write_bytes
+from pipeline.store import ROW_GROUP_ROWS, atomic_write_bytes
 from pipeline.video import Clip, iter_frames, prefetch, probe
 from stages.segment import ABSENT, RELINKED, TRACKS_SCHEMA, UNCERTAIN, SegmentConfig
 from stages.segment.background import BackgroundModel, SegmentError
 from stages.segment.detection import check_agent_count, fit_model, no_animal_error, segment_shape
 from stages.segment.framewise import segment_video_framewise
-from stages.segment.heading import heading_lag
+from stages.segment.heading import heading_lag, resolve_heading
 from stages.segment.importers.base import import_masks
-from stages.segment.measure import ABSENT_SHAPE, headings
-from stages.segment.quality import ContactSheet, quality_table, untracked_area
+from stages.segment.measure import ABSENT_SHAPE
+from stages.segment.quality import QUALITY_COLUMNS, ContactSheet, quality_table, untracked_area
 from stages.segment.tracking.relink import relink
 from stages.segment.tracking.tracker import Observation, Tracker
 
@@ -67,6 +66,7 @@ def run(ctx: StageContext) -> None:
             ctx.project.agents,
             config,
             masks_writer=lambda: ctx.table_writer("masks"),
+            tracks_writer=lambda: ctx.table_writer("tracks"),
             work_dir=ctx.out_dir,
             roi_mask=config.roi_mask_path(ctx.project),
             fps=ctx.video.fps,
@@ -82,8 +82,11 @@ def run(ctx: StageContext) -> None:
             masks_writer=lambda: ctx.table_writer("masks"),
             fps=ctx.video.fps,
         )
-    tracks = info.pop("tracks")
-    ctx.write_table("tracks", tracks)
+    tracks = info.pop("tracks", None)
+    if tracks is None:  # segment_video wrote them in row groups; what the summary reads
+        tracks = pq.read_table(ctx.path("tracks"), columns=list(QUALITY_COLUMNS))
+    else:
+        ctx.write_table("tracks", tracks)
     untracked = info.pop("untracked", None)
     fps = info.pop("fps")
     quality = quality_table(
@@ -193,6 +196,7 @@ def segment_video(
     n_agents: int,
     config: SegmentConfig,
     masks_writer,
+    tracks_writer,
     work_dir: Path,
     roi_mask: Path | None = None,
     stop: int | None = None,
@@ -204,7 +208,7 @@ def segment_video(
     segment and track every frame in provisional slots, spooling the masks (:func:`_track`);
     check what was found (:func:`_check_detections`); relink identities after contacts
     (:func:`_relink`); write the masks (:func:`_write_masks`) and the tracks
-    (:func:`_track_rows`) in the final slots.
+    (:func:`_write_tracks`) in the final slots.
 
     Parameters
     ----------
@@ -221,6 +225,8 @@ def segment_video(
     masks_writer
         Makes the :class:`pipeline.store.TableWriter` of the masks artifact (called once the
         masks are ready, so a failed run leaves no temporary file).
+    tracks_writer
+        Makes the :class:`pipeline.store.TableWriter` of the tracks artifact (likewise).
     work_dir
         Folder for the provisional masks spool (the stage's output folder).
     roi_mask
@@ -233,7 +239,8 @@ def segment_video(
 
     Returns
     -------
-    A dict of run facts for the manifest, plus ``"tracks"``: the tracks table.
+    A dict of run facts for the manifest, plus ``"untracked"`` (per frame, the foreground
+    area where no agent is) and ``"sheet"`` (the contact sheet, PNG bytes).
     """
     t_start = time.perf_counter()
     length = probe(path, fps).n_frames if stop is None else stop
@@ -258,19 +265,16 @@ def segment_video(
         mapping, swaps, doubtful = _relink(tracked, n_agents, model, config)
         t_relink = time.perf_counter()
         _write_masks(masks_writer, spool, mapping, skip, keep)
-        table = _tracks_table(tracked, mapping, swaps, doubtful, video_id, video_info.fps)
+        flags = _write_tracks(
+            tracks_writer, tracked, mapping, swaps, doubtful, video_id, video_info.fps, skip, keep
+        )
     finally:
         cv2.setNumThreads(cv_threads)
         spool.remove()
-    n_frames = tracked.n_frames
-    n_frames = n_frames - skip if keep is None else min(keep, n_frames - skip)
+    n_frames = len(flags)
     untracked = np.array(tracked.untracked[skip : skip + n_frames])
-    del tracked  # what the tracking pass kept (a few hundred bytes a frame) is in the table now
-    tracks = _in_range(table, skip, keep)
-    flags = tracks.column("flags").to_numpy()
     t_end = time.perf_counter()
     return {
-        "tracks": tracks,
         "untracked": untracked,
         "sheet": sheet.png(mapping, model.height, model.width),
         "fps": video_info.fps,
@@ -501,82 +505,90 @@ def _write_masks(
                 writer.write(table)
 
 
-def _tracks_table(
+def _write_tracks(
+    tracks_writer,
     tracked: _Tracked,
     mapping: np.ndarray,
     swaps: list[tuple[int, tuple[int, ...]]],
     doubtful: np.ndarray,
     video_id: str,
     fps: float,
-) -> pa.Table:
-    """The tracks of every frame (context frames included) in their final slots.
+    skip: int,
+    keep: int | None,
+) -> np.ndarray:
+    """Write the tracks of the frames in range in their final slots; return their flags.
 
     The rows :class:`~stages.segment.measure.TrackRows` would make (frame after frame, slot
     after slot; an absent shape carries ``ABSENT`` and score 0; the head/tail axis is the body
-    core's where one was measured), built column by column from the tracking pass's arrays and
-    cast to the table's types at once, so an hour of video needs no per-row objects and no
-    second copy of every measurement. ``doubtful`` (F, N, provisional slots) adds the
-    ``UNCERTAIN`` flag: the relinker's episodes that no cue decided; a swap frame ``RELINKED``.
-    ``tracked``'s shape columns are used up (removed as they are gathered).
+    core's where one was measured), gathered from the tracking pass's arrays one row group
+    at a time: the whole table of an hour of video (15 MB beside the 26 MB of arrays) never
+    exists, so the stage's memory is the arrays and a row group. The heading needs each
+    agent's whole track, so it is resolved first, one agent at a time. ``doubtful`` (F, N,
+    provisional slots) adds the ``UNCERTAIN`` flag: the relinker's episodes that no cue
+    decided; a swap frame ``RELINKED``. Context frames (``skip``, ``keep``: see
+    :func:`_with_context`) are tracked but not written. Returns the (frames, slots) flags of
+    the frames written.
     """
     n_frames, n_agents = mapping.shape
     # source[t, f]: the provisional slot whose values go to final slot f in frame t.
     source = np.empty_like(mapping)
     np.put_along_axis(source, mapping, np.broadcast_to(np.arange(n_agents), mapping.shape), 1)
 
-    def final(values: np.ndarray) -> np.ndarray:
-        return np.take_along_axis(tracked.column(values), source, axis=1).ravel()
+    def final(values: np.ndarray, rows: slice = slice(None)) -> np.ndarray:
+        """(frames, final slots) of one per-slot array, for ``rows`` of frames."""
+        return np.take_along_axis(tracked.column(values)[rows], source[rows], axis=1)
 
-    frame = np.repeat(np.arange(n_frames, dtype=np.int64), n_agents)
-    agent = np.tile(np.arange(1, n_agents + 1, dtype=np.int64), n_frames)
-    area = final(tracked.shape["area"])
-    absent = area == 0
-    flags = final(tracked.flags).astype(np.int64)
-    flags |= np.where(final(doubtful), UNCERTAIN, 0)
+    absent = final(tracked.shape["area"]) == 0
+    flags = final(tracked.flags)
+    flags |= np.where(final(doubtful), UNCERTAIN, 0).astype(flags.dtype)
     if swaps:
-        flags.reshape(n_frames, n_agents)[sorted({t for t, _ in swaps})] |= RELINKED
+        flags[sorted({t for t, _ in swaps})] |= RELINKED
     flags[absent] |= ABSENT
     # The head/tail axis: the body core's ellipse where one was measured and the agent is there.
-    core = final(tracked.has_axis).astype(bool) & ~absent
-    axis = {}
-    for name, values in zip(("angle", "major", "minor"), tracked.axis, strict=True):
-        axis[name] = np.where(core, final(values), final(tracked.shape[name]))
-    elongation = np.full(len(frame), math.inf)
-    np.divide(axis["major"], axis["minor"], out=elongation, where=axis["minor"] > 0)
-    heading = headings(
-        frame,
-        agent,
-        final(tracked.shape["cx"]),
-        final(tracked.shape["cy"]),
-        axis["angle"],
-        elongation,
-        (flags & ABSENT) == 0,
-        heading_lag(fps),
-    )
-    del axis, elongation
-    # Each remaining column is gathered when its turn comes and cast at once, and the tracking
-    # pass's array it came from is let go, so only one full-precision column exists beside
-    # the table at a time and the table replaces the arrays instead of adding to them.
-    tracked.shape.pop("area")
-    columns = {
-        "frame": lambda: frame,
-        "agent": lambda: agent,
-        "area": lambda: area,
-        **{
-            k: partial(lambda name: final(tracked.shape.pop(name)), k)
-            for k in (*_SHAPE_INTS, *_SHAPE_FLOATS)
-            if k != "area"
-        },
-        "heading": lambda: heading,
-        "score": lambda: np.where(absent, 0.0, final(tracked.score)),
-        "flags": lambda: flags,
-    }
-    arrays = [pa.repeat(pa.scalar(video_id, pa.string()), len(frame))]
-    for f in TRACKS_SCHEMA:
-        if f.name != "video_id":
-            values = columns[f.name]()
-            arrays.append(pa.array(values.astype(f.type.to_pandas_dtype()), f.type))
-    return pa.Table.from_arrays(arrays, schema=TRACKS_SCHEMA)
+    core = final(tracked.has_axis) & ~absent
+
+    def axis(name: str) -> np.ndarray:
+        values = tracked.axis[("angle", "major", "minor").index(name)]
+        return np.where(core, final(values), final(tracked.shape[name]))
+
+    present = (flags & ABSENT) == 0
+    heading = np.empty((n_frames, n_agents), np.float32)
+    lag, every = heading_lag(fps), np.arange(n_frames)
+    for f in range(n_agents):
+        major, minor = axis("major")[:, f], axis("minor")[:, f]
+        elongation = np.full(n_frames, math.inf)
+        np.divide(major, minor, out=elongation, where=minor > 0)
+        heading[:, f] = resolve_heading(
+            final(tracked.shape["cx"])[:, f],
+            final(tracked.shape["cy"])[:, f],
+            axis("angle")[:, f],
+            present[:, f],
+            frames=every,
+            lag=lag,
+            elongation=elongation,
+        )
+    first = skip
+    last = n_frames if keep is None else min(n_frames, skip + keep)
+    step = max(1, ROW_GROUP_ROWS // n_agents)
+    with tracks_writer() as writer:
+        for a in range(first, last, step):
+            rows = slice(a, min(a + step, last))
+            n = rows.stop - rows.start
+            values = {
+                "frame": np.repeat(np.arange(a - skip, a - skip + n), n_agents),  # from 0
+                "agent": np.tile(np.arange(1, n_agents + 1), n),
+                **{k: final(tracked.shape[k], rows) for k in (*_SHAPE_INTS, *_SHAPE_FLOATS)},
+                "heading": heading[rows],
+                "score": np.where(absent[rows], 0.0, final(tracked.score, rows)),
+                "flags": flags[rows],
+            }
+            arrays = [pa.repeat(pa.scalar(video_id, pa.string()), n * n_agents)]
+            for f in TRACKS_SCHEMA:
+                if f.name != "video_id":
+                    column = values[f.name].ravel().astype(f.type.to_pandas_dtype())
+                    arrays.append(pa.array(column, f.type))
+            writer.write(pa.Table.from_arrays(arrays, schema=TRACKS_SCHEMA))
+    return flags[first:last]
 
 
 def _with_context(path, context: int):

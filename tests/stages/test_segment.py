@@ -474,3 +474,34 @@ def test_tracking_arrays_grow_past_the_probed_frame_count():
     for k in grown.shape:
         np.testing.assert_array_equal(grown.column(grown.shape[k]), roomy.column(roomy.shape[k]))
     np.testing.assert_array_equal(grown.features(), roomy.features())
+
+
+def test_tracks_written_in_row_groups_equal_the_whole_table(pass_by, tmp_path, monkeypatch):
+    # An hour of video is written a row group at a time; here groups of 5 frames, on a frame
+    # range whose context frames are tracked but not written (the range starts mid-group).
+    import stages.segment.run as segment_run
+    from pipeline.store import TableWriter
+
+    batches = []
+    write = TableWriter.write
+
+    def counted(self, table):
+        if self.path.name == "v.tracks.parquet":
+            batches.append(table.num_rows)
+        write(self, table)
+
+    monkeypatch.setattr(TableWriter, "write", counted)
+    root = pass_by[0]
+    tables = {}
+    for rows in (segment_run.ROW_GROUP_ROWS, 10):
+        monkeypatch.setattr(segment_run, "ROW_GROUP_ROWS", rows)
+        folder = tmp_path / str(rows)
+        folder.mkdir()
+        project = write_project(folder, {"v": root / "frames"}, v={"frames": [7, 40]})
+        manifest, out = run_segment(project)
+        tables[rows] = pq.read_table(out / "v.tracks.parquet")
+        assert manifest["info"]["frames"] == 33
+    whole, groups = tables.values()
+    assert batches == [66] + [10] * 6 + [6]  # 33 frames of 2 agents: once, then 5 at a time
+    assert groups.to_pandas().equals(whole.to_pandas())
+    assert groups.column("frame").to_pylist() == [t for t in range(33) for _ in range(2)]
