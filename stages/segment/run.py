@@ -27,7 +27,7 @@ from pipeline.masks import (
 )
 from pipeline.progress import progress
 from pipeline.stage import StageContext
-from pipeline.store import ROW_GROUP_ROWS, atomic_write_bytes
+from pipeline.store import atomic_write_bytes
 from pipeline.video import Clip, iter_frames, prefetch, probe
 from stages.segment import ABSENT, RELINKED, TRACKS_SCHEMA, UNCERTAIN, SegmentConfig
 from stages.segment.background import BackgroundModel, SegmentError
@@ -297,6 +297,10 @@ def segment_video(
     }
 
 
+TRACK_BATCH_ROWS = 8192
+"""Rows of the tracks gathered from the tracking arrays at a time (the writer gathers them
+into row groups): each costs its columns twice over while they are cast."""
+
 _SHAPE_INTS = ("area", "x0", "y0", "x1", "y1")
 _SHAPE_FLOATS = ("cx", "cy", "angle", "major", "minor")
 
@@ -520,12 +524,11 @@ def _write_tracks(
 
     The rows :class:`~stages.segment.measure.TrackRows` would make (frame after frame, slot
     after slot; an absent shape carries ``ABSENT`` and score 0; the head/tail axis is the body
-    core's where one was measured), gathered from the tracking pass's arrays one row group
-    at a time: the whole table of an hour of video (15 MB beside the 26 MB of arrays) never
-    exists, so the stage's memory is the arrays and a row group. The heading needs each
-    agent's whole track, so it is resolved first, one agent at a time. ``doubtful`` (F, N,
-    provisional slots) adds the ``UNCERTAIN`` flag: the relinker's episodes that no cue
-    decided; a swap frame ``RELINKED``. Context frames (``skip``, ``keep``: see
+    core's where one was measured), gathered from the tracking pass's arrays
+    :data:`TRACK_BATCH_ROWS` rows at a time: the whole table of an hour of video (15 MB beside
+    the 26 MB of arrays) never exists. The heading needs each agent's whole track, so it is
+    resolved first, one agent at a time. ``doubtful`` (F, N, provisional slots) adds the
+    ``UNCERTAIN`` flag: the relinker's episodes that no cue decided; a swap frame ``RELINKED``. Context frames (``skip``, ``keep``: see
     :func:`_with_context`) are tracked but not written. Returns the (frames, slots) flags of
     the frames written.
     """
@@ -544,24 +547,27 @@ def _write_tracks(
     if swaps:
         flags[sorted({t for t, _ in swaps})] |= RELINKED
     flags[absent] |= ABSENT
-    # The head/tail axis: the body core's ellipse where one was measured and the agent is there.
-    core = final(tracked.has_axis) & ~absent
-
-    def axis(name: str) -> np.ndarray:
-        values = tracked.axis[("angle", "major", "minor").index(name)]
-        return np.where(core, final(values), final(tracked.shape[name]))
-
     present = (flags & ABSENT) == 0
     heading = np.empty((n_frames, n_agents), np.float32)
     lag, every = heading_lag(fps), np.arange(n_frames)
     for f in range(n_agents):
-        major, minor = axis("major")[:, f], axis("minor")[:, f]
+        # One agent's whole track at a time (what resolve_heading reads), gathered 1-D.
+        def track(values: np.ndarray, f: int = f) -> np.ndarray:
+            return tracked.column(values)[every, source[:, f]]
+
+        # The head/tail axis: the body core's ellipse where one was measured and the agent is.
+        core = track(tracked.has_axis) & ~absent[:, f]
+        angle, major, minor = (
+            np.where(core, track(values), track(tracked.shape[name]))
+            for values, name in zip(tracked.axis, ("angle", "major", "minor"), strict=True)
+        )
         elongation = np.full(n_frames, math.inf)
         np.divide(major, minor, out=elongation, where=minor > 0)
+        del major, minor, core
         heading[:, f] = resolve_heading(
-            final(tracked.shape["cx"])[:, f],
-            final(tracked.shape["cy"])[:, f],
-            axis("angle")[:, f],
+            track(tracked.shape["cx"]),
+            track(tracked.shape["cy"]),
+            angle,
             present[:, f],
             frames=every,
             lag=lag,
@@ -569,7 +575,7 @@ def _write_tracks(
         )
     first = skip
     last = n_frames if keep is None else min(n_frames, skip + keep)
-    step = max(1, ROW_GROUP_ROWS // n_agents)
+    step = max(1, TRACK_BATCH_ROWS // n_agents)
     with tracks_writer() as writer:
         for a in range(first, last, step):
             rows = slice(a, min(a + step, last))

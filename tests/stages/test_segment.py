@@ -493,8 +493,8 @@ def test_tracks_written_in_row_groups_equal_the_whole_table(pass_by, tmp_path, m
     monkeypatch.setattr(TableWriter, "write", counted)
     root = pass_by[0]
     tables = {}
-    for rows in (segment_run.ROW_GROUP_ROWS, 10):
-        monkeypatch.setattr(segment_run, "ROW_GROUP_ROWS", rows)
+    for rows in (segment_run.TRACK_BATCH_ROWS, 10):
+        monkeypatch.setattr(segment_run, "TRACK_BATCH_ROWS", rows)
         folder = tmp_path / str(rows)
         folder.mkdir()
         project = write_project(folder, {"v": root / "frames"}, v={"frames": [7, 40]})
