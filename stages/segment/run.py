@@ -589,10 +589,10 @@ def _write_tracks(
                 "flags": flags[rows],
             }
             arrays = [pa.repeat(pa.scalar(video_id, pa.string()), n * n_agents)]
-            for f in TRACKS_SCHEMA:
-                if f.name != "video_id":
-                    column = values[f.name].ravel().astype(f.type.to_pandas_dtype())
-                    arrays.append(pa.array(column, f.type))
+            for field in TRACKS_SCHEMA:
+                if field.name != "video_id":
+                    column = values[field.name].ravel().astype(field.type.to_pandas_dtype())
+                    arrays.append(pa.array(column, field.type))
             writer.write(pa.Table.from_arrays(arrays, schema=TRACKS_SCHEMA))
     return flags[first:last]
 
