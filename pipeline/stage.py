@@ -18,6 +18,7 @@ import pyarrow as pa
 
 from pipeline.config import Project, ProjectError, VideoSpec, stage_config
 from pipeline.store import (
+    ROW_GROUP_BYTES,
     ROW_GROUP_ROWS,
     ArtifactError,
     TableSpec,
@@ -244,10 +245,14 @@ class StageContext:
         return path
 
     def table_writer(
-        self, artifact: str, video_id: str | None = None, row_group_rows: int = ROW_GROUP_ROWS
+        self,
+        artifact: str,
+        video_id: str | None = None,
+        row_group_rows: int = ROW_GROUP_ROWS,
+        row_group_bytes: int = ROW_GROUP_BYTES,
     ) -> TableWriter:
         """A streaming writer (row groups of up to ``row_group_rows`` rows or
-        :data:`~pipeline.store.ROW_GROUP_BYTES`) for one Parquet artifact, committed on exit."""
+        ``row_group_bytes``) for one Parquet artifact, committed on exit."""
         a = self.stage.artifact(artifact)
         if a.spec is None:
             raise ArtifactError(
@@ -255,7 +260,9 @@ class StageContext:
             )
         path = self.path(artifact, video_id)
         self.record_file(path)
-        return TableWriter(path, a.spec, row_group_rows=row_group_rows)
+        return TableWriter(
+            path, a.spec, row_group_rows=row_group_rows, row_group_bytes=row_group_bytes
+        )
 
     def record_file(self, path: str | Path) -> None:
         """Register an output file written (atomically) into this stage's folder."""

@@ -44,6 +44,11 @@ log = logging.getLogger(__name__)
 
 BATCH = 256  # frames per Parquet row group of the masks file
 
+MASKS_GROUP_BYTES = 2**20
+"""Bytes of label maps per row group of the masks artifact. Writing a group costs about three
+times its size while it is encoded and compressed: at the default 4 MB that was 10 MB of
+the stage's peak on an hour of video; the masks' readers read a few frames at a time."""
+
 
 def run(ctx: StageContext) -> None:
     """Write ``<video>.masks.parquet`` and ``<video>.tracks.parquet`` for ``ctx.video``."""
@@ -55,7 +60,7 @@ def run(ctx: StageContext) -> None:
             ctx.video.id,
             ctx.project.agents,
             config,
-            masks_writer=lambda: ctx.table_writer("masks"),
+            masks_writer=lambda: ctx.table_writer("masks", row_group_bytes=MASKS_GROUP_BYTES),
             roi_mask=config.roi_mask_path(ctx.project),
             fps=ctx.video.fps,
         )
@@ -65,7 +70,7 @@ def run(ctx: StageContext) -> None:
             ctx.video.id,
             ctx.project.agents,
             config,
-            masks_writer=lambda: ctx.table_writer("masks"),
+            masks_writer=lambda: ctx.table_writer("masks", row_group_bytes=MASKS_GROUP_BYTES),
             tracks_writer=lambda: ctx.table_writer("tracks"),
             work_dir=ctx.out_dir,
             roi_mask=config.roi_mask_path(ctx.project),
@@ -79,7 +84,7 @@ def run(ctx: StageContext) -> None:
             ctx.video.id,
             ctx.project.agents,
             config,
-            masks_writer=lambda: ctx.table_writer("masks"),
+            masks_writer=lambda: ctx.table_writer("masks", row_group_bytes=MASKS_GROUP_BYTES),
             fps=ctx.video.fps,
         )
     tracks = info.pop("tracks", None)
