@@ -31,12 +31,16 @@ from stages.features.compute import Chunk, ChunkedFeatures, KeypointSeries, Trac
 
 log = logging.getLogger(__name__)
 
-CHUNK_FRAMES = 2048
+CHUNK_FRAMES = 1024
 """Frames of features computed and written at a time (the output does not depend on it).
 
-Its working set is what the stage's memory grows by up to the first full chunk: on an hour of
-video (benchmarks/long_video.py's, 431 features) the stage peaked at 234 MB with 4,096 frames,
-217 MB with 2,048, 212 MB with 1,024, at 5.3, 5.5 and 6.5 s."""
+Its working set (the features in float64, their table, and the writer's gathered rows) is
+what the stage's memory grows by up to the first full chunk: on an hour of video
+(benchmarks/long_video.py's, 431 features) the stage peaked at 234 MB with 4,096 frames,
+217 MB with 2,048, 212 MB with 1,024, at 5.3, 5.5 and 6.5 s (2026-12-18); with the packages
+of 2026-12-25, 276 MB with 2,048 and 268 MB with 1,024 or 512, against 229 / 227 MB on its
+3,000 frames. What grows with the video beside it is the Parquet writer's metadata, about
+0.9 KB per column chunk until the file is closed (27 row groups of 433 columns: 10 MB)."""
 
 BATCH_ROWS = 65_536
 """Rows of the heatmaps and tracks tables read at a time."""
