@@ -45,9 +45,9 @@ log = logging.getLogger(__name__)
 BATCH = 256  # frames per Parquet row group of the masks file
 
 MASKS_GROUP_BYTES = 2**20
-"""Bytes of label maps per row group of the masks artifact. Writing a group costs about three
-times its size while it is encoded and compressed: at the default 4 MB that was 10 MB of
-the stage's peak on an hour of video; the masks' readers read a few frames at a time."""
+"""Bytes of label maps per row group of the masks artifact: the writer gathers this much
+before it writes (at the default 4 MB the masks phase of an hour of video peaked 9.8 MB over
+its start, at 1 MB 6.7 MB); the masks' readers read a few frames at a time."""
 
 
 def run(ctx: StageContext) -> None:
