@@ -148,7 +148,7 @@ def table(records: list[dict], args: argparse.Namespace) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--workdir", type=Path, default=ROOT / "runs" / "defaults_run")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="discovery seeds")
@@ -164,7 +164,7 @@ def main() -> None:
         help='stage settings for every run, as JSON (a smoke test: \'{"classify": {"steps": 5}}\')',
     )
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "defaults_run.md")
-    args = p.parse_args()
+    args = p.parse_args(argv)
 
     args.workdir.mkdir(parents=True, exist_ok=True)
     world = make_world(args.workdir / "world", args)
@@ -195,7 +195,8 @@ def main() -> None:
                 fh.write(json.dumps(record) + "\n")
             args.out.write_text(table(records, args))
             print(table(records, args), flush=True)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
