@@ -11,6 +11,8 @@ import json
 
 import cv2
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from evaluation.synth import SynthConfig, SynthConfigError, make_dataset
@@ -18,20 +20,43 @@ from evaluation.synth.behaviour import OTHER
 from evaluation.synth.world import M, World
 
 
+def _pixels(png: bytes) -> bytes:
+    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    return repr((image.shape, str(image.dtype))).encode() + image.tobytes()
+
+
 def _digest(folder) -> str:
+    """Of a dataset's content, not its bytes: decoded pixels (frames, and the label maps in
+    the masks tables) and table values. The bytes change with the packages: a Parquet file
+    records its writer's version, and a PNG encoder may compress differently."""
     h = hashlib.sha256()
     for p in sorted(folder.rglob("*")):
-        if p.is_file():
-            h.update(str(p.relative_to(folder)).encode())
+        if not p.is_file():
+            continue
+        h.update(str(p.relative_to(folder)).encode())
+        if p.suffix == ".png":
+            h.update(_pixels(p.read_bytes()))
+        elif p.suffix == ".parquet":
+            table = pq.read_table(p)
+            for name, column in zip(table.column_names, table.columns, strict=True):
+                h.update(f"{name}: {column.type}".encode())
+                if pa.types.is_binary(column.type):
+                    for png in column.to_pylist():
+                        h.update(_pixels(png))
+                else:
+                    h.update(repr(column.to_pylist()).encode())
+        else:
             h.update(p.read_bytes())
     return h.hexdigest()
 
 
 def test_default_output_of_a_seed_is_unchanged(tmp_path):
-    # Digest of this dataset (frames, ground truth, synth.json, project.yaml) made by the code
-    # before rest and huddle existed (commit 4606882): opting out must leave it byte for byte.
+    # Digest of this dataset (frames, ground truth, synth.json, project.yaml) as the code
+    # before rest and huddle existed (commit 4606882) made it: opting out must leave it as it
+    # was. (Its bytes, made by 4606882 and by 353022c with the packages of 2026-12-25, were
+    # equal file by file; the digest is of the content so that new packages keep it.)
     make_dataset(tmp_path, SynthConfig(frames=45, width=96, height=96, frame_format="png", seed=3))
-    assert _digest(tmp_path) == "bd45e149294fb440c1a45a1f8afab8445631d6d1755171e87e761d9adf39fe4e"
+    assert _digest(tmp_path) == "eff983189d7d1e5e5eb9f6eaa07d2705842b17e24052409037b10608b6966232"
     assert "rest" not in json.loads((tmp_path / "synth.json").read_text())["config"]
 
 
