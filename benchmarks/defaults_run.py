@@ -44,10 +44,9 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.machine import cpu_name  # noqa: E402
 from pipeline.project_file import write_project_file  # noqa: E402
+from stages.discover import DiscoverConfig  # noqa: E402
 
 STAGES = ("discover", "heatmaps", "features", "classify", "predict", "evaluate")
-EPOCHS = 15
-"""Discovery's default epoch count (``DiscoverConfig.epochs``): the schedule of the GPU."""
 
 
 def bkind(*args: str) -> None:
@@ -186,15 +185,18 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 if spe is None:
                     raise SystemExit(f"{name}: run default-s{seed} first (steps per epoch)")
-                stages["discover"]["steps"] = stages["discover"].get("epochs", EPOCHS) * spe
+                stages["discover"]["steps"] = (
+                    stages["discover"].get("epochs", DiscoverConfig().epochs) * spe
+                )
                 if args.classify_steps:
                     stages.setdefault("classify", {})["steps"] = args.classify_steps
             record = run_one(world, name, stages, args.workdir)
             records.append(record)
             with results.open("a") as fh:
                 fh.write(json.dumps(record) + "\n")
-            args.out.write_text(table(records, args))
-            print(table(records, args), flush=True)
+            text = table(records, args)
+            args.out.write_text(text)
+            print(text, flush=True)
     return 0
 
 

@@ -18,8 +18,6 @@ the ``bkind`` command does (``system`` unless set). Prints a Markdown table.
 from __future__ import annotations
 
 import argparse
-import ctypes
-import ctypes.util
 import functools
 import os
 import resource
@@ -32,6 +30,8 @@ os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")  # as bkind.cli doe
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+import pyarrow as pa  # noqa: E402
 
 import stages.segment.run as segment_run  # noqa: E402
 from bkind.cli import main as bkind_main  # noqa: E402
@@ -62,11 +62,6 @@ class _Sampler:
         return now
 
 
-def _trim() -> None:
-    """Hand the C heap's free memory back to the system (glibc's ``malloc_trim``)."""
-    ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim(0)
-
-
 def _wrap(name: str, sampler: _Sampler, rows: list[tuple], trim: bool) -> None:
     fn = getattr(segment_run, name)
 
@@ -74,8 +69,8 @@ def _wrap(name: str, sampler: _Sampler, rows: list[tuple], trim: bool) -> None:
     def timed(*args, **kwargs):
         start, t0 = sampler.reset(), time.perf_counter()
         out = fn(*args, **kwargs)
-        if trim:
-            _trim()
+        if trim:  # as the runner does between units: malloc_trim under the system allocator
+            pa.default_memory_pool().release_unused()
         end = _rss_mb()
         rows.append((name, start, max(sampler.peak, end), end, time.perf_counter() - t0))
         return out
@@ -90,7 +85,8 @@ def main() -> int:
     parser.add_argument(
         "--trim",
         action="store_true",
-        help="malloc_trim after each phase (glibc): what is live, not what the heap keeps",
+        help="hand freed memory back after each phase (Arrow's release_unused: glibc's "
+        "malloc_trim under the system allocator): what is live, not what the heap keeps",
     )
     args = parser.parse_args()
     sampler, rows = _Sampler(), []

@@ -533,9 +533,9 @@ def _write_tracks(
     :data:`TRACK_BATCH_ROWS` rows at a time: the whole table of an hour of video (15 MB beside
     the 26 MB of arrays) never exists. The heading needs each agent's whole track, so it is
     resolved first, one agent at a time. ``doubtful`` (F, N, provisional slots) adds the
-    ``UNCERTAIN`` flag: the relinker's episodes that no cue decided; a swap frame ``RELINKED``. Context frames (``skip``, ``keep``: see
-    :func:`_with_context`) are tracked but not written. Returns the (frames, slots) flags of
-    the frames written.
+    ``UNCERTAIN`` flag: the relinker's episodes that no cue decided; a swap frame ``RELINKED``.
+    Context frames (``skip``, ``keep``: see :func:`_with_context`) are tracked but not
+    written. Returns the (frames, slots) flags of the frames written.
     """
     n_frames, n_agents = mapping.shape
     # source[t, f]: the provisional slot whose values go to final slot f in frame t.
