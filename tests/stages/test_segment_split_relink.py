@@ -151,6 +151,22 @@ def test_relink_trusts_animals_that_come_out_where_they_went_in():
     assert swaps == [] and (mapping == np.arange(2)).all() and not doubtful.any()
 
 
+def test_relink_doubts_a_rest_in_contact_in_which_one_animal_was_mostly_hidden():
+    # The same rest, but for 3 frames one animal shows 45% of its body (under the other):
+    # they may have traded places there, so coming out where they went in confirms nothing.
+    cx, cy, feats, groups = _long_merge((60.0, 40.5), (60.0, 59.5))
+    areas = np.full(cx.shape, 500.0)
+    kept = relink(cx, cy, feats, groups, 20.0, areas=areas)
+    assert not kept[2].any()
+    areas[55:58, 1] = 225.0
+    mapping, swaps, doubtful = relink(cx, cy, feats, groups, 20.0, areas=areas)
+    assert swaps == [] and (mapping == np.arange(2)).all()
+    assert doubtful[40:81].all() and not doubtful[:40].any() and not doubtful[81:].any()
+    # Only the member that shrank counts: its share must fall under ``still_area``.
+    areas[55:58, 1] = 325.0
+    assert not relink(cx, cy, feats, groups, 20.0, areas=areas)[2].any()
+
+
 def test_relink_restores_same_look_animals_of_different_size_after_a_long_merge():
     # A small and a large animal of one colour pile up for 40 frames and come out with their
     # slots swapped by the tracker: their size, learned from the frames each was alone,

@@ -32,6 +32,8 @@ def relink(
     window: int = 25,
     motion_frames: int = 10,
     still_margin: float = 0.5,
+    areas: np.ndarray | None = None,
+    still_area: float = 0.6,
 ) -> tuple[np.ndarray, list[tuple[int, tuple[int, ...]]], np.ndarray]:
     """Revisit identities after every episode in which agents shared a blob.
 
@@ -56,6 +58,14 @@ def relink(
         members come out where they went in: every other reading moves them further, by more
         than this many animal lengths in all (animals resting or huddling in contact). This
         only confirms the slots; it never swaps them.
+    areas
+        (F, N) mask areas per frame and slot (NaN where absent), for ``still_area``.
+    still_area
+        Stillness does not confirm an episode in which a member's part shrank under this
+        share of its median area alone before it: an animal mostly hidden under another is
+        where same-look animals trade places unseen, then come out where the other went in
+        (a huddle of two synthetic mice, swapped in its frame where one showed 49% of its
+        body, came out with each slot within 0.9 lengths of its entry and was confirmed).
 
     Returns
     -------
@@ -76,6 +86,7 @@ def relink(
     if n < 2 or n_frames == 0:
         return mapping, [], doubtful
     cx, cy = cx.copy(), cy.copy()  # swapped in place below; the caller's stay as they were
+    areas = np.full_like(cx, np.nan) if areas is None else areas.copy()
     alone = groups < 0
     present = ~np.isnan(cx)
     # Motion over the drift lag: frames in which nothing moves (animals at rest, a held frame)
@@ -100,8 +111,10 @@ def relink(
         pre = [_window(alone, present, [s], start - 1, -1, window) for s in members]
         if end + 1 >= n_frames:  # never apart again: only stillness can confirm the slots
             last = n_frames - 1
-            if any(w is None for w in pre) or not _still(
-                cx, cy, members, pre, last, length, still_margin
+            if (
+                any(w is None for w in pre)
+                or _hidden(areas, members, pre, start, n_frames, still_area)
+                or not _still(cx, cy, members, pre, last, length, still_margin)
             ):
                 doubtful[start:, members] = True
             continue
@@ -112,7 +125,9 @@ def relink(
             continue
         if not (use_features or short):
             first = [w[0] for w in post]
-            if not _still(cx, cy, members, pre, first, length, still_margin):
+            if _hidden(areas, members, pre, start, end + 1, still_area) or not _still(
+                cx, cy, members, pre, first, length, still_margin
+            ):
                 doubtful[start : end + 2, members] = True  # nothing to decide by
             continue
         cost = np.zeros((k, k))
@@ -145,6 +160,7 @@ def relink(
         cx[t:] = cx[t:, inv]
         cy[t:] = cy[t:, inv]
         features[t:] = features[t:, inv]
+        areas[t:] = areas[t:, inv]
         alone[t:] = alone[t:, inv]
         present[t:] = present[t:, inv]
         doubtful[t:] = doubtful[t:, inv]
@@ -212,6 +228,23 @@ def _still(
         return False
     perm, decided = _decide(cost, members, max(members) + 1, margin)
     return perm is None and decided
+
+
+def _hidden(
+    areas: np.ndarray,
+    members: list[int],
+    pre: list[np.ndarray],
+    start: int,
+    stop: int,
+    share: float,
+) -> bool:
+    """Whether a member's area fell under ``share`` of its median alone (``pre``) in the episode."""
+    for s, w in zip(members, pre, strict=True):
+        inside = areas[start:stop, s]
+        inside = inside[np.isfinite(inside)]
+        if inside.size and inside.min() < share * np.nanmedian(areas[w, s]):
+            return True
+    return False
 
 
 def _decide(
