@@ -500,9 +500,7 @@ def _relink(
         tracked.column(tracked.groups),
         math.sqrt(model.animal_area),
         margin=config.relink_margin,
-        areas=np.where(
-            tracked.column(tracked.present), tracked.column(tracked.shape["area"]), np.nan
-        ),
+        areas=tracked.column(tracked.shape["area"]),
     )
 
 

@@ -59,7 +59,8 @@ def relink(
         than this many animal lengths in all (animals resting or huddling in contact). This
         only confirms the slots; it never swaps them.
     areas
-        (F, N) mask areas per frame and slot (NaN where absent), for ``still_area``.
+        (F, N) mask areas per frame and slot (read where ``cx`` is not NaN), for
+        ``still_area``.
     still_area
         Stillness does not confirm an episode in which a member's part shrank under this
         share of its median area alone before it: an animal mostly hidden under another is
@@ -86,9 +87,10 @@ def relink(
     if n < 2 or n_frames == 0:
         return mapping, [], doubtful
     cx, cy = cx.copy(), cy.copy()  # swapped in place below; the caller's stay as they were
-    areas = np.full_like(cx, np.nan) if areas is None else areas.copy()
     alone = groups < 0
     present = ~np.isnan(cx)
+    # A float copy (swapped in place below), NaN where absent.
+    areas = np.where(present, np.nan if areas is None else areas, np.nan)
     # Motion over the drift lag: frames in which nothing moves (animals at rest, a held frame)
     # show no posture drift and repeat one between-agent difference, so they would make
     # any feature look informative (see _feature_scales).
