@@ -227,16 +227,24 @@ def _synth_child(video: str, gt: str, resting: str, agents: str, out: str) -> No
     import json
 
     import pandas as pd
+    import pyarrow.parquet as pq
 
     from benchmarks.segment_flies import frame_kinds
     from benchmarks.segment_flies import segment as run_segment
     from evaluation.identity import mask_metrics
+    from evaluation.mask_quality import quality_warning
     from pipeline.masks import read_masks
+    from stages.segment.quality import quality_table
 
     n = int(agents)
     info = run_segment(Path(video), Path(out), agents=n)
     m = mask_metrics(info["masks"], gt, n)
-    tracks = pd.read_parquet(Path(out) / f"{Path(video).stem}.tracks.parquet")
+    tracks_path = Path(out) / f"{Path(video).stem}.tracks.parquet"
+    tracks = pd.read_parquet(tracks_path)
+    quality = quality_table(
+        "v", pq.read_table(tracks_path), n, info["fps"], info["animal_area"], info["untracked"]
+    )
+    warning = quality_warning("v", quality) or ""  # the line `bkind run` would print
     flags = tracks.pivot(index="frame", columns="agent", values="flags").to_numpy()
     wrong, flagged, switches_flagged = flagged_errors(m, flags)
     _, truth = read_masks(gt)
@@ -258,6 +266,15 @@ def _synth_child(video: str, gt: str, resting: str, agents: str, out: str) -> No
                 "wrong": wrong,
                 "flagged": flagged / wrong if wrong else None,
                 "switches_flagged": switches_flagged,
+                "warning": ", ".join(
+                    kind
+                    for kind, words in (
+                        ("masks", "masks look wrong"),
+                        ("identity", "identities may be swapped"),
+                    )
+                    if words in warning.lower()
+                )
+                or "-",
             }
         )
     )
@@ -325,7 +342,7 @@ def synth_rows(
             rows.append(
                 f"| {agents} mice {side}px, seed {seed} {vid}, {label} | {iou} | "
                 f"{kinds} | {r['idf1']:.3f} | {r['switches']} ({r['switches_flagged']} flagged) | "
-                f"{r['uncertain']:.1%} | {r['wrong']} | {flagged} |"
+                f"{r['uncertain']:.1%} | {r['wrong']} | {flagged} | {r.get('warning', '(not measured)')} |"
             )
             print(rows[-1], flush=True)
     return rows
@@ -376,8 +393,8 @@ def main() -> None:
         print(
             "| video | mean mask IoU per agent | IoU apart | IoU touching | "
             "IoU one partly hidden | IoU resting | IDF1 | ID switches | uncertain rows | "
-            "identity errors | errors flagged uncertain |\n"
-            "|---|---|---|---|---|---|---|---|---|---|---|"
+            "identity errors | errors flagged uncertain | warning |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"
         )
         synth_rows(other, args.synth, args.seeds, Path(args.work), args.case, args.video)
         return
