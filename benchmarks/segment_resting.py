@@ -226,7 +226,6 @@ def _synth_child(video: str, gt: str, resting: str, agents: str, out: str) -> No
     """
     import json
 
-    import pandas as pd
     import pyarrow.parquet as pq
 
     from benchmarks.segment_flies import frame_kinds
@@ -239,11 +238,9 @@ def _synth_child(video: str, gt: str, resting: str, agents: str, out: str) -> No
     n = int(agents)
     info = run_segment(Path(video), Path(out), agents=n)
     m = mask_metrics(info["masks"], gt, n)
-    tracks_path = Path(out) / f"{Path(video).stem}.tracks.parquet"
-    tracks = pd.read_parquet(tracks_path)
-    quality = quality_table(
-        "v", pq.read_table(tracks_path), n, info["fps"], info["animal_area"], info["untracked"]
-    )
+    table = pq.read_table(Path(out) / f"{Path(video).stem}.tracks.parquet")
+    tracks = table.to_pandas()
+    quality = quality_table("v", table, n, info["fps"], info["animal_area"], info["untracked"])
     warning = quality_warning("v", quality) or ""  # the line `bkind run` would print
     flags = tracks.pivot(index="frame", columns="agent", values="flags").to_numpy()
     wrong, flagged, switches_flagged = flagged_errors(m, flags)
